@@ -15,7 +15,8 @@ reports said about later times (a stop or new move replans).
 
 Fault injection: :meth:`silence`, :meth:`inject_garbage`,
 :meth:`corrupt_next_checksum`, :meth:`stall_at` (``FS``), :meth:`limit_hit_at`
-(``WL``), :meth:`raise_flag` (any flag) and :meth:`vanish`.
+(``WL``) at a position, :meth:`stop_motion` (either, at a time), :meth:`raise_flag`
+(any flag) and :meth:`vanish`.
 """
 
 from __future__ import annotations
@@ -109,6 +110,7 @@ class ZaberEmulator:
         self._pending: list[tuple[float, str | None, str, float | None]] = []
         self._alert_due: float | None = None
         self._faults: list[tuple[float, str]] = []  # armed (position_mm, flag)
+        self._stop_next: tuple[float, str, float] | None = None  # armed (bench time, flag, after_s)
         # fault injection state
         self.silent = False
         self.vanished = False
@@ -185,6 +187,31 @@ class ZaberEmulator:
         """A (misplaced) limit sensor at ``position_mm``: motion stops there with ``WL``."""
         with self._lock:
             self._faults.append((position_mm, "WL"))
+
+    def stop_motion(self, at: float | None = None, flag: str = "FS", after_s: float = 0.005) -> None:
+        """A stall (``FS``) or a limit switch (``WL``) in time rather than in place: the
+        motion under way at bench time ``at`` (default now) stops where it is ``after_s``
+        later; if none is under way then, the next motion commanded stops ``after_s`` into
+        it.  Either way the flag is raised and the motion ends there, as with :meth:`stall_at`."""
+        with self._lock:
+            now = self._now()
+            at = now if at is None else max(float(at), now)
+            self._stop_next = (at, flag, float(after_s))
+            segs = [s for s in self._segs if s.t1 > now]
+            if segs and self._arm_stop(segs):
+                self._replan(now, segs)
+
+    def _arm_stop(self, segs: list[_Seg]) -> bool:
+        """Turn an armed :meth:`stop_motion` into a fault position on ``segs`` if it falls inside."""
+        assert self._stop_next is not None
+        at, flag, after = self._stop_next
+        t_stop = max(at, segs[0].t0) + after
+        if t_stop >= segs[-1].t1:
+            return False
+        seg = next(s for s in segs if t_stop < s.t1)
+        self._faults.append((seg.pos(t_stop), flag))
+        self._stop_next = None
+        return True
 
     def raise_flag(self, flag: str) -> None:
         """Make ``flag`` active now (e.g. ``"FF"``); a fault also stops motion."""
@@ -312,6 +339,8 @@ class ZaberEmulator:
                 continue
             keep.append((t, add, remove, rearm))
         self._pending = keep
+        if segs and self._stop_next is not None:
+            self._arm_stop(segs)
         if segs:
             segs, fault = self._truncate_at_faults(segs)
             if fault is not None:

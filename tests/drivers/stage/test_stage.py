@@ -153,6 +153,28 @@ def test_limit_hit(stage: ZaberStage, emulator: ZaberEmulator) -> None:
     assert info.value.flag == "WL"
 
 
+def test_stop_motion_stops_the_move_under_way_where_it_is_then(stage, emulator, bench) -> None:
+    stage.home()
+    stage.move_abs(80.0, wait=False)
+    t = bench.clock.now() + 0.2
+    planned = emulator.position_mm(t + 0.005)  # where the unchanged plan has the stage 5 ms later
+    assert 0.0 < planned < 80.0
+    emulator.stop_motion(at=t, flag="FS")
+    with pytest.raises(MovementFailed) as info:
+        stage.wait_idle()
+    assert info.value.flag == "FS"
+    assert stage.position_mm() == pytest.approx(planned, abs=1e-3)
+
+
+def test_stop_motion_with_nothing_moving_stops_the_next_move(stage, emulator) -> None:
+    stage.home()
+    emulator.stop_motion(flag="WL")
+    with pytest.raises(MovementFailed) as info:
+        stage.move_abs(30.0)
+    assert info.value.flag == "WL"
+    assert 0.0 < stage.position_mm() < 1.0  # 5 ms into the move, from rest
+
+
 def test_critical_fault_flag(stage: ZaberStage, emulator: ZaberEmulator) -> None:
     stage.home()
     emulator.raise_flag("FF")
