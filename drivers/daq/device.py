@@ -13,7 +13,10 @@ One acquisition at a time (the 6341 has one AI timing engine).  A reader
 thread reads fixed-size blocks into a preallocated buffer with a bounded
 timeout and puts copies on a bounded queue; an error (overflow, timeout,
 device lost, full queue) ends the stream and is raised by :meth:`Acquisition.blocks`
-after every block read before it has been handed out.
+after every block read before it has been handed out.  An error from stopping
+and clearing the task once the stream is over (every value read was delivered,
+e.g. the device unplugged a moment after the last read) loses nothing: it is kept
+in :attr:`Acquisition.close_error` and not raised.
 """
 
 from __future__ import annotations
@@ -47,7 +50,9 @@ class Acquisition:
     """A running acquisition: its reader thread, its queue, its outcome.
 
     Consumers call :meth:`blocks` (or :meth:`get`).  ``error`` holds the error
-    that ended the stream, if any; ``values_delivered`` counts values queued.
+    that ended the stream, if any; ``close_error`` one raised by stopping or
+    clearing the task once the stream was over (not raised: nothing was lost);
+    ``values_delivered`` counts values queued.
     """
 
     def __init__(
@@ -69,6 +74,7 @@ class Acquisition:
         self._closed = False
         self._close_lock = threading.Lock()
         self.error: DaqError | None = None
+        self.close_error: DaqError | None = None
         self.values_delivered = 0
         if plan.mode is Mode.INTERNAL:
             self._proc: Counter | PatternAverager = PatternAverager(
@@ -197,8 +203,8 @@ class Acquisition:
                 step()
             except DaqError as exc:  # already failed or lost: keep the first error
                 errors.append(exc)
-        if self.error is None and errors:
-            self.error = errors[0]
+        if errors:  # the stream is over and every value read was delivered: kept, not raised
+            self.close_error = errors[0]
         if self._on_end is not None:
             self._on_end(self)
 

@@ -146,6 +146,25 @@ def test_device_removed_is_device_lost(make_rig):
         rig.daq.acquire_per_pattern(RATE)
 
 
+def test_device_removed_after_the_last_read_loses_nothing_and_raises_nothing(make_rig, quantize):
+    """Unplugged just as the finished task is stopped: every value was delivered, so the stream
+    ends normally; the stop's error is kept in close_error, not raised (it ended nothing)."""
+    rig = make_rig(n_edges=3000)
+    stop_task = rig.fake.stop_task
+
+    def unplugged_then_stopped(task):
+        rig.fake.faults.remove_device(at=rig.bench.clock.now())
+        return stop_task(task)
+
+    rig.fake.stop_task = unplugged_then_stopped
+    acq = rig.daq.acquire_per_pattern(RATE, n_patterns=3000)
+    blocks, error = collect(acq)
+    assert error is None
+    np.testing.assert_array_equal(tiled(blocks), quantize(rig.bench.level(np.arange(3000)), 5.0))
+    assert isinstance(acq.close_error, DaqDeviceLost) and acq.close_error.code == -50405
+    assert acq.error is None
+
+
 def test_internal_clock_averages_and_stays_aligned_despite_50ppm(make_rig, quantize):
     """Mode (b) over 2 s: DMD 50 ppm fast, DAQ timebase 50 ppm slow."""
     n = 40_000  # 2 s at 20 kHz
