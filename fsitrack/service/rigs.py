@@ -95,11 +95,13 @@ class _HostClock:
 
 def sim_rig_factory(bench_config: dict, rate_hz: float = 20_000.0, serial: str = "url",
                     on_bench: Callable[[Any], None] | None = None, timing: dict | None = None,
-                    **simrig_kwargs: Any):
+                    on_rig: Callable[[Any], None] | None = None, **simrig_kwargs: Any):
     """A factory of rigs on a fresh simulated bench (one bench per run).
 
-    ``on_bench(bench)`` is called with each new bench before the run uses it,
-    so tests and the reliability matrix can inject faults.
+    ``on_bench(bench)`` is called with each new bench before its fakes are made,
+    ``on_rig(sim_rig)`` once they are attached and the drivers open (before the
+    stage homes), so tests, the reliability matrix and the daemon's ``sim.fault``
+    (:mod:`fsitrack.sim.faults`) can inject faults.
     """
     from fsitrack.sim.bench import Bench, SimRig
 
@@ -109,6 +111,8 @@ def sim_rig_factory(bench_config: dict, rate_hz: float = 20_000.0, serial: str =
         if on_bench is not None:
             on_bench(bench)
         with SimRig(bench, serial=serial, **simrig_kwargs) as rig:
+            if on_rig is not None:
+                on_rig(rig)
             o = bench.optics
             rig.stage.home()
             yield OpenRig(rig.dmd, rig.daq, rig.stage, bench.clock, o.M, o.N, o.upsample, o.x0, o.y0,
