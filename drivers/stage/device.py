@@ -148,7 +148,7 @@ class ZaberStage:
         self.sleep = sleep
         self.transport = transport or Transport(
             config.url, device=config.device, timeout_s=config.timeout_s,
-            use_checksum=config.use_checksum,
+            use_checksum=config.use_checksum, clock=clock,
         )
         self._speed_mm_s: float | None = None  # cached for motion time bounds
         self._accel_mm_s2: float | None = None

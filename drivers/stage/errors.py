@@ -71,7 +71,12 @@ class NotHomed(StageError):
 
 
 class StageTimeout(StageError, DeviceTimeout):
-    """No matching reply arrived within the bounded time."""
+    """No matching reply arrived within the bounded time.  ``asked_at``: when the caller asked
+    for the unanswered request, on the transport's clock (the stage's), if known."""
+
+    def __init__(self, message: str, *, asked_at: float | None = None) -> None:
+        super().__init__(message)
+        self.asked_at = asked_at
 
 
 class StageLost(StageError, DeviceLost):

@@ -116,7 +116,7 @@ class PositionLogger:
     after each reply; sample ``k`` is scheduled at ``t0 + k / rate_hz`` and
     the thread sleeps with ``sleep`` (default: the stage's) until then.
     ``stop()`` returns ``(t, mm)`` arrays.  Errors end the thread and are
-    re-raised by ``stop()``.
+    re-raised by ``stop()``; ``error_time`` is when (on ``clock``) it was raised.
     """
 
     def __init__(self, stage: ZaberStage, *, rate_hz: float = 100.0,
@@ -133,6 +133,7 @@ class PositionLogger:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._error: BaseException | None = None
+        self.error_time: float | None = None
         self._thread: threading.Thread | None = None
 
     def start(self) -> PositionLogger:
@@ -158,6 +159,7 @@ class PositionLogger:
                     delay = t0 + k * self.period - self.clock()
                 self.sleep(delay)
         except BaseException as exc:  # reported by stop()
+            self.error_time = self.clock()
             self._error = exc
 
     def samples(self) -> tuple[np.ndarray, np.ndarray]:

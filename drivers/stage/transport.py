@@ -46,6 +46,7 @@ class Transport:
         use_checksum: bool = True,
         serial_factory: Callable[..., Any] = serial.serial_for_url,
         alert_queue_len: int = 256,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         if timeout_s <= 0:
             raise ValueError("timeout_s must be > 0")
@@ -62,6 +63,7 @@ class Transport:
         self._infos: collections.deque[Info] = collections.deque(maxlen=alert_queue_len)
         self._lost: str | None = None
         self.garbage_count = 0
+        self.clock = clock  # stamps StageTimeout.asked_at (the read deadline is host time)
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> None:
@@ -109,6 +111,7 @@ class Transport:
         The caller interprets ``OK``/``RJ`` and flags.
         """
         timeout = self.timeout_s if timeout_s is None else timeout_s
+        asked_at = self.clock()  # before the lock: another thread's request may hold the port
         with self._lock:
             port = self._ensure_port()
             message_id = self._next_id
@@ -131,7 +134,8 @@ class Transport:
                         return reply
                 if time.monotonic() >= deadline:
                     raise StageTimeout(
-                        f"no reply to {text!r} (id {message_id}) within {timeout:g} s on {self.url}"
+                        f"no reply to {text!r} (id {message_id}) within {timeout:g} s on {self.url}",
+                        asked_at=asked_at,
                     )
 
     def poll(self) -> None:

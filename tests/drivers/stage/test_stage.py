@@ -191,6 +191,18 @@ def test_garbage_lines_skipped_and_logged(stage, emulator, caplog) -> None:
     assert any("garbage" in r.getMessage() for r in caplog.records)
 
 
+def test_a_timeout_says_when_its_request_was_asked_for(stage, emulator, bench) -> None:
+    """On the stage's clock (bench time here), taken when the caller asked: a run uses it to
+    tell a stage lost during the acquisition from one lost after its last sample."""
+    stage.home()  # bench time passes while homing
+    emulator.silence()
+    asked = bench.clock.now()
+    assert asked > 0
+    with pytest.raises(StageTimeout) as info:
+        stage.position_mm()
+    assert info.value.asked_at == asked == pytest.approx(bench.clock.now())
+
+
 def test_silence_times_out(stage: ZaberStage, emulator: ZaberEmulator) -> None:
     emulator.silence()
     with pytest.raises(StageTimeout) as info:
