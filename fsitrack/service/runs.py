@@ -19,7 +19,10 @@ A run is executed by a worker thread through the states of
   position leaves the FOV, or the signal falls back under the threshold),
   timeout, stop or abort.
 * **finishing** — devices stopped, storage flushed, results and pictures
-  written, the stop record last.
+  written, the stop record last.  Once the acquisition's last sample is in,
+  a device that fails while being stopped or closed costs nothing acquired:
+  it is logged and flags the run ``degraded`` ("dmd stop while finishing:
+  ..."), never fails it.
 
 The trigger latency (threshold crossing to the first pattern) is measured
 and stored with the run.
@@ -37,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from fsitrack.drivers.errors import DeviceError
+from fsitrack.drivers.errors import DeviceError, DeviceTimeout
 from fsitrack.io import plan_file
 from fsitrack.packing import place
 from fsitrack.patterns import A0
@@ -135,7 +138,11 @@ class Snapshot:
 
 
 class PreflightError(RuntimeError):
-    """The pre-flight check failed; the message says what to fix."""
+    """The pre-flight check failed; the message says what to fix, ``device`` what is at fault."""
+
+    def __init__(self, message: str, device: str | None = None) -> None:
+        super().__init__(message)
+        self.device = device
 
 
 class Cancelled(Exception):
@@ -283,9 +290,14 @@ class RunManager:
             self._program_error = None
             raise e
 
-    def _stage_fault(self, writer, e: BaseException | None = None, what: str = "program") -> None:
+    def _stage_fault(self, writer, e: BaseException | None = None, what: str = "program",
+                     t_err: float | None = None, t_last: float | None = None) -> None:
         """While acquiring the stage is not essential: a stage device error (the program's,
-        or ``e``) is logged and flags the run as degraded; the acquisition goes on."""
+        or ``e``) is logged and flags the run as degraded; the acquisition goes on.
+
+        It is "while finishing" if it struck after ``t_last``, the time of the acquisition's
+        last sample (rig clock): a timeout when its unanswered request was asked for, anything
+        else when it was raised (``t_err``; the program's own when ``e`` is None)."""
         if e is None:
             e = getattr(self, "_program_error", None)
             if e is None:
@@ -293,10 +305,31 @@ class RunManager:
             if not isinstance(e, DeviceError):
                 self._check_program()  # anything else still fails the run
             self._program_error = None
-        reason = f"stage {what}: {type(e).__name__}: {e}"
-        writer.event("warning", f"{reason}; the run goes on without it", degraded=True)
+            t_err = self._program_error_t
+        t_fault = getattr(e, "asked_at", None)
+        t_fault = t_err if t_fault is None else t_fault
+        finishing = t_last is not None and t_fault is not None and t_fault > t_last
+        self._degrade(writer, e, f"stage {what}", finishing)
+
+    def _degrade(self, writer, e: BaseException, what: str, finishing: bool = True) -> None:
+        """Log ``e`` (from ``what``, e.g. "dmd stop") and flag the run degraded: the run goes on.
+
+        Used for the stage while acquiring, and for any device that fails after the
+        acquisition's last sample (``finishing``: nothing acquired is lost)."""
+        when = " while finishing" if finishing else ""
+        reason = f"{what}{when}: {type(e).__name__}: {e}"
+        goes_on = "every sample was acquired" if finishing else "the run goes on without it"
+        writer.event("warning", f"{reason}; {goes_on}", degraded=True,
+                     device=getattr(e, "device", what.split()[0]))
         self.broadcast({"kind": "info", "message": reason, "run_id": self.run_id})
         self._degraded.append(reason)
+
+    def _finishing(self, writer, what: str, fn: Callable[[], Any]) -> None:
+        """Run a device's finishing step (stop, close); a failure degrades the run, see :meth:`_degrade`."""
+        try:
+            fn()
+        except Exception as e:  # every sample is in: a lost device costs nothing acquired
+            self._degrade(writer, e, what)
 
     def _run(self, req: RunRequest, params: PlanParams) -> None:
         self._degraded: list[str] = []
@@ -318,6 +351,7 @@ class RunManager:
         self._created.set()
 
         status, reason, extra = ExitStatus.FAILED, "", {}
+        acquired = False  # the acquisition is over and its devices stopped: only the rig's close is left
         snap_stop = threading.Event()
         snapper = threading.Thread(target=self._snapshots, args=(snap_stop,), daemon=True)
         snapper.start()
@@ -326,25 +360,31 @@ class RunManager:
                 try:
                     status, reason, extra = self._acquire(rig, req, writer, plan)
                 finally:
-                    stats = getattr(getattr(rig.dmd, "transport", None), "stats", None) or {}
-                    if stats.get("timeouts") or stats.get("stalls_cleared"):  # absorbed by the retry
-                        writer.event("warning", "dmd: USB transfers retried", **stats)
+                    _log_retries(rig, writer)
                     _quiet(rig.dmd.stop)
                     _quiet(rig.daq.stop)
                     if getattr(rig, "stage", None) is not None:
                         _quiet(rig.stage.stop)
+                acquired = True
         except Cancelled:
             status = ExitStatus.ABORTED if self._abort.is_set() else ExitStatus.STOPPED
             reason = "aborted by request" if self._abort.is_set() else "stopped by request"
-        except DeviceError as e:
-            status, reason = ExitStatus.FAILED, f"{e.device}: {type(e).__name__}: {e}"
-            self._fail(writer, reason)
-        except Exception as e:  # every run closes with a status
-            status, reason = ExitStatus.FAILED, f"{type(e).__name__}: {e}"
-            self._fail(writer, reason, traceback.format_exc())
+        except Exception as e:
+            if acquired:  # raised by closing the rig after a run that ended: it loses nothing
+                self._degrade(writer, e, f"{getattr(e, 'device', 'rig')} close")
+            elif isinstance(e, DeviceError):
+                status, reason = ExitStatus.FAILED, f"{e.device}: {type(e).__name__}: {e}"
+                self._fail(writer, reason)
+            else:  # every run closes with a status
+                device = getattr(e, "device", None)  # e.g. a pre-flight check naming the DAQ
+                status = ExitStatus.FAILED
+                reason = (f"{device}: " if device else "") + f"{type(e).__name__}: {e}"
+                self._fail(writer, reason, traceback.format_exc())
         finally:
             snap_stop.set()
             snapper.join(1.0)
+            if self._degraded and status != ExitStatus.FAILED:
+                extra["degraded"] = "; ".join(self._degraded)
             self._finish(writer, status, reason, extra)
 
     def _fail(self, writer, reason: str, tb: str | None = None) -> None:
@@ -466,18 +506,20 @@ class RunManager:
             self._pipe = FramePipeline(plan.layout, background=background)
         if req.stage.kind != "none" and logger is None:
             logger, program = self._start_stage(rig, req.stage)
+        t_first: dict = {}
+        ended: list[float] = []  # _stream puts the last sample's rig time in once every sample is in
         try:
-            t_first = {}
-            status, reason, use_frames = self._stream(rig, req, writer, L, t_first, trigger)
+            status, reason, use_frames = self._stream(rig, req, writer, L, t_first, trigger, ended)
         finally:
             truth = None
             if logger is not None:
                 program.join(60.0)
-                self._stage_fault(writer)
+                t_last = ended[0] if ended else None
+                self._stage_fault(writer, t_last=t_last)
                 try:
                     t_log, mm_log = logger.stop()
                 except DeviceError as e:  # the logger is not essential: no ground truth, flagged
-                    self._stage_fault(writer, e, "position logger")
+                    self._stage_fault(writer, e, "position logger", logger.error_time, t_last)
                     t_log, mm_log = logger.samples()
                     writer.append_stage(t_log, mm_log)
                 else:
@@ -486,8 +528,6 @@ class RunManager:
         self._to(State.FINISHING, writer)
         extra = {"frames_acquired": self._pipe.frames_done, "_use_frames": use_frames,
                  "_rate_hz": rig.rate_hz, "_truth": truth}
-        if self._degraded:
-            extra["degraded"] = "; ".join(self._degraded)
         if trigger:
             extra["trigger_latency_s"] = t_first.get("t0", np.nan) - trigger["t_cross"]
             extra["trigger"] = trigger
@@ -522,16 +562,17 @@ class RunManager:
         rig.dmd.set_playlist([const_slot])
         try:
             values = self._show_and_read(rig, n, None, repeats=n)
-        except DeviceError as e:
+        except DeviceTimeout as e:  # the DAQ saw no sync edge (a lost device is raised as itself)
             line = getattr(getattr(rig.daq, "config", None), "sync_line", "the configured line")
             raise PreflightError(f"pre-flight: the DMD's sync out does not reach {line} "
-                                 f"({type(e).__name__}: {e})") from e
+                                 f"({type(e).__name__}: {e})", device="daq") from e
         cfg = getattr(rig.daq, "config", None)
         range_v = float(cfg.channel.range_v) if cfg is not None else None
         peak = float(np.max(np.abs(values)))
         if range_v is not None and peak >= 0.98 * range_v:
             raise PreflightError(f"pre-flight: the ADC clips on the all-on pattern ({peak:.3f} V of a "
-                                 f"+-{range_v:g} V range): raise devices.daq.range_v or lower the light")
+                                 f"+-{range_v:g} V range): raise devices.daq.range_v or lower the light",
+                                 device="daq")
         need = raw_bytes_needed(L * (2 if mode == Mode.MONITOR else 1)) + (64 << 20)
         free = free_bytes(self.store.state_dir)
         if free < need:
@@ -622,11 +663,13 @@ class RunManager:
         else:
             raise ValueError(f"stage.kind must be none, single_pass or back_and_forth, got {prog.kind!r}")
         self._program_error = None
+        self._program_error_t: float | None = None
 
         def run_program() -> None:
             try:
                 target(*args, **kwargs)
             except BaseException as e:  # reaches the run thread through _check_program
+                self._program_error_t = rig.clock.now()
                 self._program_error = e
 
         program = threading.Thread(target=run_program, name="stage-program", daemon=True)
@@ -648,7 +691,10 @@ class RunManager:
         x, y = mapped_x[0], mapped_y[1]
         return x - x[0], y - y[0], (float(x[0]), float(y[0]))
 
-    def _stream(self, rig, req, writer, L, t_first, trigger) -> tuple[ExitStatus, str, int | None]:
+    def _stream(self, rig, req, writer, L, t_first, trigger,
+                ended: list) -> tuple[ExitStatus, str, int | None]:
+        """The acquisition.  When it ends normally (every sample the run gets is in) ``ended``
+        gets the rig time of its last sample: a device that fails after that degrades the run."""
         pipe = self._pipe
         M, N = rig.M, rig.N
         rig.hold()
@@ -661,17 +707,20 @@ class RunManager:
         exits = ExitRule(M, N, req.exit_frames, exit_v, req.exit_leave_fov)
         deadline = time.monotonic() + req.timeout_s
         status, reason, use_frames = ExitStatus.SUCCESS, "all frames acquired", None
+        n_in = 0
+        t_plan_last = t_first["t0"] + (L - 1) / rig.rate_hz  # the last sample's time, if all come
         try:
             with rig.clock.released():
                 for block in acq.blocks():
                     writer.append_samples(block.first_index, block.values)
+                    n_in = block.first_index + block.values.size
                     f_before = pipe.frames_done
                     with self._pipe_lock:
                         pipe.feed(block.values)
                     f_after = pipe.frames_done
                     if self._abort.is_set():
                         raise Cancelled()
-                    self._stage_fault(writer)
+                    self._stage_fault(writer, t_last=t_plan_last)
                     if self._stop.is_set():
                         status, reason = ExitStatus.STOPPED, "stopped by request"
                         break
@@ -683,9 +732,18 @@ class RunManager:
                     if time.monotonic() > deadline:
                         status, reason = ExitStatus.STOPPED, f"timeout after {req.timeout_s} s"
                         break
+            ended.append(t_first["t0"] + (n_in - 1) / rig.rate_hz)
         finally:
-            rig.dmd.stop()
-            _stop_acquisition(rig, acq)
+            if ended:  # every sample is in: a device lost now costs nothing acquired
+                self._finishing(writer, "dmd stop", rig.dmd.stop)
+                self._finishing(writer, "daq stop", lambda: _stop_acquisition(rig, acq))
+                if getattr(acq, "close_error", None) is not None:
+                    self._degrade(writer, acq.close_error, "daq stop")
+            else:
+                try:
+                    rig.dmd.stop()
+                finally:
+                    _stop_acquisition(rig, acq)
         return status, reason, use_frames
 
 
@@ -725,6 +783,16 @@ def _stop_acquisition(rig, acq) -> None:
     reader thread, which may be waiting for bench time to pass."""
     with rig.clock.released():
         acq.stop()
+
+
+def _log_retries(rig, writer) -> None:
+    """Transients a bounded retry absorbed (DMD USB timeouts/stalls, stage garbage lines): logged."""
+    stats = getattr(getattr(rig.dmd, "transport", None), "stats", None) or {}
+    if stats.get("timeouts") or stats.get("stalls_cleared"):
+        writer.event("warning", "dmd: USB transfers retried", **stats)
+    garbage = getattr(getattr(getattr(rig, "stage", None), "transport", None), "garbage_count", 0)
+    if isinstance(garbage, int) and garbage:
+        writer.event("warning", "stage: garbage lines skipped", garbage_lines=garbage)
 
 
 def _quiet(fn) -> None:

@@ -163,6 +163,47 @@ def test_preflight_names_a_sync_line_that_gets_nothing(tmp_path):
     result = m.wait(60)
     assert result["status"] == "failed"
     assert "pre-flight" in result["reason"] and "/Dev1/PFI3" in result["reason"]
+    assert result["reason"].startswith("daq: PreflightError")
+
+
+def test_a_rig_that_fails_to_close_after_a_complete_run_degrades_it(tmp_path):
+    """Closing the rig raises after every sample is in (the drivers' closes are best effort, so
+    the fault matrix cannot provoke this): the run is kept as a success flagged degraded."""
+    import contextlib
+
+    from fsitrack.drivers.dmd.errors import DeviceDisconnected
+
+    inner = rigs.sim_rig_factory(BENCH, stage_config=FAST_STAGE, emulator_settings=fast_emulator())
+
+    @contextlib.contextmanager
+    def closing_fails():
+        with inner() as rig:
+            yield rig
+        raise DeviceDisconnected("DMD controller disconnected while closing")
+
+    store = RunStore(tmp_path / "state")
+    m = runs.RunManager(closing_fails, store, (M, N, 2), cache_dir=tmp_path / "cache")
+    run_id = m.start(runs.RunRequest(mode="track", frames=50))
+    result = m.wait(120)
+    assert result["status"] == "success", result
+    assert result["degraded"].startswith("dmd close while finishing: DeviceDisconnected"), result
+    assert store.read_samples(run_id).size == 50 * 10
+    assert (store.get(run_id).path / "results" / "image.npy").exists()
+    warned = [e for e in store.read_events(run_id) if e["fields"].get("degraded")]
+    assert [e["fields"]["device"] for e in warned] == ["dmd"]
+
+
+def test_preflight_tells_a_lost_daq_from_a_sync_line_that_gets_nothing(tmp_path):
+    """A DAQ that is gone when the pre-flight reads is named as lost, not as a wiring fault."""
+    def remove_daq(rig):
+        rig.faults.remove_daq()
+
+    m = manager(tmp_path, on_rig=remove_daq)
+    m.start(runs.RunRequest(mode="track", frames=20))
+    result = m.wait(60)
+    assert result["status"] == "failed"
+    assert result["reason"].startswith("daq: DaqDeviceLost"), result["reason"]
+    assert "sync out" not in result["reason"]
 
 
 def test_preflight_refuses_a_clipping_adc(tmp_path):
