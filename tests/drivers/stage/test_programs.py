@@ -11,6 +11,7 @@ from fsitrack.drivers.stage import (
     MovementFailed,
     PositionLogger,
     StageConfigError,
+    StageLost,
     ZaberStage,
     back_and_forth,
     single_pass,
@@ -56,6 +57,29 @@ def test_logger_rate_is_deterministic(stage, bench) -> None:
     with bench.clock.released():
         t, _ = logger.stop()
     assert np.allclose(np.diff(t), 0.01)
+
+
+def test_logger_error_says_when_it_struck() -> None:
+    """The logger's error carries the time (on its clock) it was raised: a run uses it to
+    tell a logger lost during the acquisition from one lost after its last sample."""
+    now = [10.0]
+
+    class DyingStage:
+        calls = 0
+
+        def position_mm(self) -> float:
+            self.calls += 1
+            if self.calls == 3:
+                raise StageLost("the port went away")
+            return 1.0
+
+    logger = PositionLogger(DyingStage(), rate_hz=100.0, clock=lambda: now[0],
+                            sleep=lambda s: now.__setitem__(0, now[0] + max(s, 0.0))).start()
+    logger._thread.join(10.0)
+    with pytest.raises(StageLost):
+        logger.stop()
+    assert logger.error_time == pytest.approx(10.02)
+    assert logger.samples()[0].tolist() == pytest.approx([10.0, 10.01])
 
 
 def test_back_and_forth_bounded_by_duration(stage, bench) -> None:
