@@ -1,4 +1,5 @@
-"""``fsitrack`` service commands: daemon, start/stop/abort, status, watch, runs, show, config check, demo.
+"""``fsitrack`` service commands: daemon, start/stop/abort, status, watch, runs, show, config check, demo,
+sim fault.
 
 Reading commands take ``--json``.  Exit codes: 0 success; 1 the command ran and
 failed (a run that failed, a daemon error); 2 bad usage or input; 3 the daemon
@@ -250,6 +251,31 @@ def reconstruct_run(a) -> int:
     return EXIT_OK
 
 
+def cmd_sim_fault(a) -> int:
+    """Arm a device fault for the next run on a simulated daemon (or list what can be armed)."""
+    if a.name is not None and a.phase is None:
+        raise ValueError("fsitrack sim fault NAME needs --phase: before, upload, armed, acquiring, finishing")
+    params = {"clear": True} if a.clear else {}
+    if a.name is not None:
+        params.update(fault=a.name, phase=a.phase)
+    with _client(a) as c:
+        r = c.call("sim.fault", **params)
+    if a.name is not None:
+        text = f"armed {a.name} at {a.phase} for the next run"
+    else:
+        text = "\n".join(f"{f['fault']:<14} {f['device']:<6} {','.join(f['phases']):<40} {f['what']}"
+                         for f in r["faults"])
+        armed = r.get("armed")
+        text += "\narmed: " + (f"{armed['fault']} at {armed['phase']}" if armed else "nothing")
+        last = r.get("last")
+        if last:
+            seen = "; ".join(last["injected"]) or "the run never reached the phase"
+            text += (f"\nlast: {last['fault']} at {last['phase']} in run {last['run_id']} "
+                     f"({last['status']}): {seen}")
+    _out(a, r, text)
+    return EXIT_OK
+
+
 def cmd_config_check(a) -> int:
     from .config import ConfigError, check_config, load_config
 
@@ -319,6 +345,17 @@ def add_parsers(sub) -> None:
     cp.add_argument("file", type=Path)
     cp.add_argument("--json", action="store_true")
     cp.set_defaults(func=cmd_config_check)
+
+    from fsitrack.sim.faults import PHASES
+
+    sp = sub.add_parser("sim", help="the simulated bench: rehearse device faults on a sim daemon")
+    ssub = sp.add_subparsers(dest="sim_command", required=True)
+    fp = ssub.add_parser("fault", help="arm a device fault for the next run (no NAME: what can be armed)")
+    common(fp)
+    fp.add_argument("name", nargs="?", default=None, help="e.g. dmd_unplug, daq_removed, stage_silent")
+    fp.add_argument("--phase", choices=PHASES, default=None)
+    fp.add_argument("--clear", action="store_true", help="disarm what is armed")
+    fp.set_defaults(func=cmd_sim_fault)
 
     from .calibrate import add_calibrate_parser
 

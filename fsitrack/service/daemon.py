@@ -70,8 +70,9 @@ class ServiceHandlers(Protocol):
     (``RUN_IN_PROGRESS``, ``NO_RUN``, ``NOT_FOUND``, ``DEVICE_UNAVAILABLE``, ...).
     Results must be JSON-serializable (dataclasses, numpy arrays and Paths are converted).
     Optional extras, looked up with getattr: ``set_broadcast(fn)`` (called once before
-    ``probe`` with a thread-safe ``fn(event: dict)``), and ``run_params_model`` (a dataclass
-    or pydantic model validating ``run.start`` params; else the handler gets a dict).
+    ``probe`` with a thread-safe ``fn(event: dict)``), ``run_params_model`` (a dataclass
+    or pydantic model validating ``run.start`` params; else the handler gets a dict), and
+    ``extra_methods()`` (``{name: callable}``, registered as further methods, e.g. ``sim.fault``).
     """
 
     def probe(self) -> Any:
@@ -173,6 +174,9 @@ class Daemon:
         s.register("runs.get", runs_get)
         s.register("snapshot", h.snapshot)
         s.register("shutdown", self._rpc_shutdown)
+        extra = getattr(h, "extra_methods", None)
+        for name, fn in (extra() if callable(extra) else {}).items():
+            s.register(name, fn)
 
     def _refuse_if_stopping(self) -> None:
         if self._stop_reason is not None:

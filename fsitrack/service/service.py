@@ -2,10 +2,12 @@
 
 :class:`Service` implements the daemon's ``ServiceHandlers``: ``status``,
 ``devices``, ``run_start``/``run_stop``/``run_abort``, ``runs_list``,
-``runs_get``, ``snapshot``, ``shutdown``.  At start-up it closes any run left
-open by a crash as ``interrupted`` and probes the devices; a missing device
-shows in ``status`` and makes ``run.start`` fail with the reason, but never
-keeps the service from starting.
+``runs_get``, ``snapshot``, ``shutdown``, and the extra method ``sim.fault``
+(a device fault armed for the next run, when every device is simulated; see
+:mod:`fsitrack.sim.faults`).  At start-up it closes any run left open by a crash
+as ``interrupted`` and probes the devices; a missing device shows in ``status``
+and makes ``run.start`` fail with the reason, but never keeps the service from
+starting.
 """
 
 from __future__ import annotations
@@ -24,8 +26,15 @@ from .runs import RunManager, RunRefused, RunRequest, StageProgram, Threshold
 from .storage import RunIdError, RunNotFoundError, RunStore
 
 
-def rig_factory(cfg: ServiceConfig):
-    """Rigs for this configuration: the embedded bench when every device is sim, else the real ones."""
+def all_simulated(cfg: ServiceConfig) -> bool:
+    d = cfg.devices
+    return {d.dmd.kind, d.daq.kind, d.stage.kind} == {"sim"}
+
+
+def rig_factory(cfg: ServiceConfig, **sim_hooks: Any):
+    """Rigs for this configuration: the embedded bench when every device is sim, else the real ones.
+
+    ``sim_hooks`` (``on_bench``, ``on_rig``) go to the embedded bench's factory (fault injection)."""
     kinds = {cfg.devices.dmd.kind, cfg.devices.daq.kind, cfg.devices.stage.kind}
     if kinds == {"sim"}:
         from fsitrack.sim.zaber_emulator import EmulatorSettings
@@ -37,7 +46,7 @@ def rig_factory(cfg: ServiceConfig):
             stage_config={"max_speed_mm_s": st.max_speed_mm_s, "max_accel_mm_s2": st.max_accel_mm_s2},
             emulator_settings=EmulatorSettings(max_speed_limit_mm_s=st.max_speed_mm_s,
                                                accel_mm_s2=st.max_accel_mm_s2),
-            timing=cfg.devices.daq.timing.model_dump(),
+            timing=cfg.devices.daq.timing.model_dump(), **sim_hooks,
         )
     if kinds == {"real"}:
         return real_rig_factory(cfg)
@@ -119,16 +128,23 @@ class Service:
         self._broadcast = lambda event: None
         self._devices: dict[str, Any] = {}
         self._rig_error: str | None = None
+        #: sim.fault: a fault armed for the next run's bench (every device simulated only)
+        self.faults = None
         try:
-            factory = rig_factory(cfg)
+            factory = run_factory = rig_factory(cfg)
+            if all_simulated(cfg):
+                from fsitrack.sim.faults import FaultArming
+
+                self.faults = FaultArming()  # runs open their rigs through it; probes do not
+                run_factory = rig_factory(cfg, on_bench=self.faults.on_bench, on_rig=self.faults.on_rig)
         except ValueError as e:
-            factory = None
+            factory = run_factory = None
             self._rig_error = str(e)
         o = cfg.optics
         self.manager = RunManager(
-            factory if factory is not None else _refuse_rig(self._rig_error), self.store,
+            run_factory if run_factory is not None else _refuse_rig(self._rig_error), self.store,
             (o.M, o.N, o.upsample), cache_dir=cache_dir or self.state_dir / "plans",
-            broadcast=lambda e: self._broadcast(e),
+            broadcast=self._run_event,
             config_snapshot=_jsonable(cfg.model_dump(mode="json")),
         )
         self._factory = factory
@@ -137,6 +153,14 @@ class Service:
     # --- daemon hooks ---------------------------------------------------
     def set_broadcast(self, fn) -> None:
         self._broadcast = fn
+
+    def _run_event(self, event: dict) -> None:
+        if self.faults is not None:
+            self.faults.observe(event)  # an armed fault follows the run's phases
+        self._broadcast(event)
+
+    def extra_methods(self) -> dict:
+        return {"sim.fault": self.sim_fault}
 
     def probe(self) -> dict:
         """Open each device once and say what answered (never raises)."""
@@ -256,6 +280,34 @@ class Service:
 
     def snapshot(self, images: bool = False) -> dict:
         return self.manager.snapshot().to_json(with_images=images)
+
+    def sim_fault(self, fault: str | None = None, phase: str | None = None, clear: bool = False) -> dict:
+        """Arm a device fault for the next run, on the simulated bench only (``sim.fault``).
+
+        No parameters: what can be armed (and what cannot, why), what is armed, and what
+        the last faulted run saw.  ``fault`` + ``phase``: arm it, one-shot, for the next run
+        (replacing an armed one).  ``clear``: disarm."""
+        from .rpc import METHOD_NOT_FOUND, InvalidParams, RpcError
+
+        if self.faults is None:
+            d = self.cfg.devices
+            raise RpcError(METHOD_NOT_FOUND,
+                           f"sim.fault needs every device simulated; this daemon has dmd={d.dmd.kind}, "
+                           f"daq={d.daq.kind}, stage={d.stage.kind}", {"method": "sim.fault"})
+        if clear:
+            self.faults.clear()
+        if fault is not None or phase is not None:
+            if fault is None or phase is None:
+                raise InvalidParams("sim.fault: give both fault and phase",
+                                    param="phase" if phase is None else "fault")
+            try:
+                self.faults.arm(fault, phase)
+            except ValueError as e:  # names what can be armed, or why this pair cannot occur
+                from fsitrack.sim.faults import FAULTS
+
+                raise InvalidParams(f"sim.fault: {e}", param="fault" if fault not in FAULTS else "phase") \
+                    from None
+        return self.faults.describe()
 
     def shutdown(self) -> dict:
         self.manager.stop()
