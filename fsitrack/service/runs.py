@@ -210,7 +210,10 @@ class RunManager:
             A run is in progress, or the request is invalid (the message names the field).
         """
         with self._lock:
-            if self._thread is not None and self._thread.is_alive():
+            t = self._thread
+            if t is not None and t.is_alive() and self._state is State.IDLE:
+                t.join(5.0)  # closed and idle already: its thread is only publishing run_closed
+            if t is not None and t.is_alive():
                 raise RunRefused(f"a run is in progress ({self.run_id}, {self._state.value}); "
                                  f"stop it first")
             try:

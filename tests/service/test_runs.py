@@ -206,6 +206,35 @@ def test_preflight_tells_a_lost_daq_from_a_sync_line_that_gets_nothing(tmp_path)
     assert "sync out" not in result["reason"]
 
 
+def test_a_run_started_once_status_says_idle_is_not_refused(tmp_path):
+    """Between the state going idle and its thread's last broadcast (run_closed) a client that
+    saw ``idle`` may start the next run: it must not be told a run is in progress."""
+    import threading
+
+    closing, release = threading.Event(), threading.Event()
+
+    def broadcast(event):
+        if event["kind"] == "run_closed" and not release.is_set():
+            closing.set()
+            release.wait(30)  # the old run's thread held after going idle
+
+    m = runs.RunManager(rigs.sim_rig_factory(BENCH, stage_config=FAST_STAGE,
+                                             emulator_settings=fast_emulator()),
+                        RunStore(tmp_path / "state"), (M, N, 2), cache_dir=tmp_path / "cache",
+                        broadcast=broadcast)
+    m.start(runs.RunRequest(mode="track", frames=20))
+    assert closing.wait(60)
+    assert m.state is State.IDLE
+    timer = threading.Timer(0.2, release.set)  # lets the old thread end while start() waits
+    timer.start()
+    try:
+        m.start(runs.RunRequest(mode="track", frames=20))
+    finally:
+        release.set()
+        timer.cancel()
+    assert m.wait(60)["status"] == "success"
+
+
 def test_preflight_refuses_a_clipping_adc(tmp_path):
     bright = {**BENCH, "photodiode": {**BENCH["photodiode"], "alpha": 2.0}}
     m = manager(tmp_path, cfg=bright)
