@@ -117,7 +117,8 @@ class Injector:
         check(fault, phase)
         self.fault, self.phase = fault, phase
         self.state = "preparing"  # a rig opens while the run prepares
-        self.run_id: str | None = None
+        self.run_id: str | None = None  # the run's, from its first state event after the rig opened
+        self.status: str | None = None  # how the run closed
         self.injected: list[str] = []
         self._done = False
         self._acquisition: int | None = None  # patterns the acquisition shows, once it started
@@ -126,9 +127,12 @@ class Injector:
 
     # -------------------------------------------------------------- hooks
     def observe(self, event: dict) -> None:
+        if self.run_id is None:
+            self.run_id = event.get("run_id")
         if event.get("kind") == "state":
             self.state = event.get("to", self.state)
-            self.run_id = event.get("run_id") or self.run_id
+        elif event.get("kind") == "run_closed":
+            self.status = event.get("status")
 
     def on_bench(self, bench: Any) -> None:
         self._bench = bench
@@ -231,8 +235,8 @@ class FaultArming:
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self.pending: tuple[str, str] | None = None
-        self.active: Injector | None = None
-        self.last: dict | None = None
+        self.active: Injector | None = None  # the run in progress, until it closes
+        self.latest: Injector | None = None  # the last run that took a fault
 
     def arm(self, fault: str, phase: str) -> dict:
         check(fault, phase)
@@ -247,8 +251,9 @@ class FaultArming:
     def on_bench(self, bench: Any) -> None:
         with self._lock:
             pending, self.pending = self.pending, None
-            self.active = Injector(*pending) if pending else None
-            inj = self.active
+            self.active = inj = Injector(*pending) if pending else None
+            if inj is not None:
+                self.latest = inj
         if inj is not None:
             inj.on_bench(bench)
 
@@ -264,16 +269,23 @@ class FaultArming:
         inj.observe(event)
         if event.get("kind") == "run_closed":
             with self._lock:
-                self.last = {"fault": inj.fault, "phase": inj.phase, "run_id": event.get("run_id"),
-                             "injected": list(inj.injected), "status": event.get("status")}
                 if self.active is inj:
                     self.active = None
+
+    @property
+    def last(self) -> dict | None:
+        """The last run that took a fault: what it was, what was done (live while it runs)."""
+        inj = self.latest
+        if inj is None:
+            return None
+        return {"fault": inj.fault, "phase": inj.phase, "run_id": inj.run_id, "status": inj.status,
+                "injected": list(inj.injected)}
 
     def describe(self) -> dict:
         with self._lock:
             pending = self.pending
             active = self.active
-            last = self.last
+        last = self.last
         return {"faults": catalogue(), "phases": list(PHASES),
                 "armed": None if pending is None else {"fault": pending[0], "phase": pending[1]},
                 "running": None if active is None else {"fault": active.fault, "phase": active.phase,
