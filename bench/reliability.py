@@ -1,17 +1,26 @@
-"""The fault matrix: each device fault at each phase it can reach, on the fast simulated bench.
+"""The fault matrix through the daemon's socket: each device fault at each phase it can reach.
 
-Every row runs one RunManager run with the fault injected on that run's fresh bench
-(``sim_rig_factory(..., on_bench=...)``), then a second run on a fresh, healthy bench
-with the same manager.  Printed per row: fault, phase, runs, whether the status is the
-designed one (recovered / degraded / failed), samples lost (appended to storage but
-not readable back), whether the manager is idle and reusable, whether the next run
-succeeded.  Last line: one JSON object ``{"rows", "held", "samples_lost"}``.
+One daemon child process (``fsitrack daemon``, the shipped sim config with its FOV
+shrunk to 32 x 32, or 128 x 128 with ``--full``) serves every row.  Per row, over the
+socket: the fault is armed (``sim.fault {fault, phase}``, see ``fsitrack.sim.faults``),
+``run.start``, ``status`` polled until the run has closed (every poll must be
+answered), the closing result read (``status.last_result``, ``runs.get``); from the
+state dir: the samples (``RunStore.read_samples``) against what the run accepted
+(stop.json ``samples_accepted``) and wrote (``samples_written``), and
+``fsitrack reconstruct RUN`` on them; then the same request again, healthy, which
+must succeed.  Printed per row: fault, phase, runs, status as expected, samples
+lost, daemon alive, next run ok.  Last line: one JSON object
+``{"rows", "held", "samples_lost"}``.
 
     python bench/reliability.py            # 32 x 32 FOV
-    python bench/reliability.py --full     # 128 x 128 FOV
+    python bench/reliability.py --full     # 128 x 128 FOV (adds the DAQ overflow while acquiring)
     python bench/reliability.py --kills 50 # also the SIGKILL series through the daemon
 
-``tests/reliability/test_faults_matrix.py`` runs the same ``ROWS`` with ``run_row``.
+``tests/reliability/test_faults_daemon.py`` runs the same rows through one daemon;
+``tests/reliability/test_faults_matrix.py`` runs them in-process (``run_row_inprocess``,
+the same fault arming without the daemon).  Rows are generic: a row's ``kind`` picks
+who arms its fault (``ARMERS``), so other kinds of fault (storage: disk full, a state
+dir deleted or read-only) can join the same table with an armer of their own.
 """
 
 from __future__ import annotations
@@ -21,176 +30,200 @@ import json
 import logging
 import sys
 import tempfile
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from fsitrack.service import rigs, runs
-from fsitrack.service.states import State
-from fsitrack.service.storage import RunStore
+ROOT = Path(__file__).resolve().parents[1]
+for _p in (ROOT / "tests", ROOT / "tests" / "reliability"):
+    if str(_p) not in sys.path:
+        sys.path.insert(0, str(_p))
+
+from fsitrack.service.storage import RunStore  # noqa: E402
 
 RECOVERED, DEGRADED, FAILED = "recovered", "degraded", "failed"
-
-
-def bench_config(M: int) -> dict:
-    return {
-        "clock": "fast",
-        "optics": {"M": M, "N": M, "upsample": 2, "x0": 512 - M, "y0": 384 - M},
-        "stage": {"direction": [1.0, 0.0], "mm_per_px": 0.435, "offset_px": [-30.0, M / 2 - 6]},
-        "photodiode": {"alpha": 0.02, "dark": 0.02, "read_noise_v": 1e-3, "seed": 1},
-        "wiring": {"sync_line": "/Dev1/PFI0"},
-        "scene": {"object": "letter_f", "size": 10, "background": "gradient", "background_level": 0.1},
-    }
-
-
-def full_entry_volts(cfg: dict) -> float:
-    from fsitrack.sim.bench import Bench
-
-    sc = Bench.from_config(cfg).scene
-    h, w = sc.obj.shape
-    return cfg["photodiode"]["alpha"] * float(sc.obj.sum() - (sc.background[:h, :w] * sc.mask).sum())
+WAIT = 180.0  # failure guard for one run, not a threshold
+FRAMES = 200
 
 
 @dataclass(frozen=True)
 class Row:
     fault: str
-    phase: str        # upload | armed | acquiring
+    phase: str        # before | upload | armed | acquiring | finishing
     outcome: str      # recovered | degraded | failed
-    device: str = ""  # the device a failed run's reason names
-    cause: str = ""   # a word of the cause that the reason names (case-insensitive)
-    stage: bool = False  # the run drives the stage (a stage program with a logger)
+    device: str = ""  # failed: the reason starts with "<device>:"; degraded: the flag names it
+    cause: str = ""   # a word of the cause the reason names (case-insensitive)
+    request: str = "track"  # which run (requests()): track (no stage), stage (+ a stage pass), monitor, long
+    kind: str = "device"    # who arms the fault: ARMERS[kind]
+    full_only: bool = False  # only at 128 x 128 (a plan longer than the DAQ's 2 s buffer)
 
     @property
     def id(self) -> str:
         return f"{self.fault}@{self.phase}"
 
 
+def _r(fault: str, phase: str, outcome: str, device: str = "", cause: str = "", **kw: Any) -> Row:
+    return Row(fault, phase, outcome, device, cause, **kw)
+
+
+S, M = "stage", "monitor"
 ROWS: tuple[Row, ...] = (
-    Row("dmd_unplug", "upload", FAILED, "dmd", "disconnected"),
-    Row("dmd_unplug", "armed", FAILED, "dmd", "disconnected"),
-    Row("dmd_unplug", "acquiring", FAILED, "dmd", "disconnected"),
-    Row("usb_stall", "upload", RECOVERED),
-    Row("usb_timeout", "upload", RECOVERED),
-    Row("daq_overflow", "armed", FAILED, "daq", "overflow"),
-    Row("daq_stall", "acquiring", RECOVERED),  # a run shorter than the 2 s DAQ buffer cannot overflow
-    Row("sync_missing", "acquiring", FAILED, "daq", "timeout"),
-    Row("daq_removed", "armed", FAILED, "daq", "lost"),
-    Row("daq_removed", "acquiring", FAILED, "daq", "lost"),
-    Row("stage_silent", "acquiring", DEGRADED, stage=True),
-    Row("stage_garbage", "acquiring", RECOVERED, stage=True),
-    Row("stage_stall", "armed", FAILED, "stage", "FS"),
-    Row("stage_stall", "acquiring", DEGRADED, stage=True),
-    Row("stage_limit", "acquiring", DEGRADED, stage=True),
+    # DMD: unplugged (ENODEV), USB stall (EPIPE), USB timeout
+    _r("dmd_unplug", "before", FAILED, "dmd", "disconnected"),
+    _r("dmd_unplug", "upload", FAILED, "dmd", "disconnected"),
+    _r("dmd_unplug", "armed", FAILED, "dmd", "disconnected", request=M),
+    _r("dmd_unplug", "acquiring", FAILED, "dmd", "disconnected"),
+    _r("dmd_unplug", "finishing", DEGRADED, "dmd", "disconnected"),
+    *(_r(f, p, RECOVERED, request=M if p == "armed" else "track")
+      for f in ("usb_stall", "usb_timeout") for p in ("before", "upload", "armed", "acquiring", "finishing")),
+    # DAQ: overflow (and a host stall the buffer absorbs), sync edges missing, device removed
+    _r("daq_overflow", "armed", FAILED, "daq", "overflow", request=M),
+    _r("daq_overflow", "acquiring", FAILED, "daq", "overflow", request="long", full_only=True),
+    _r("daq_stall", "armed", RECOVERED, request=M),
+    _r("daq_stall", "acquiring", RECOVERED),
+    _r("sync_missing", "before", FAILED, "daq", "sync"),
+    _r("sync_missing", "upload", FAILED, "daq", "sync"),
+    _r("sync_missing", "armed", FAILED, "daq", "timeout", request=M),
+    _r("sync_missing", "acquiring", FAILED, "daq", "timeout"),
+    _r("daq_removed", "before", FAILED, "daq", "lost"),
+    _r("daq_removed", "upload", FAILED, "daq", "lost"),
+    _r("daq_removed", "armed", FAILED, "daq", "lost", request=M),
+    _r("daq_removed", "acquiring", FAILED, "daq", "lost"),
+    _r("daq_removed", "finishing", DEGRADED, "daq", "lost"),
+    # stage: silent, garbage bytes, stall fault (FS), limit hit (WL)
+    _r("stage_silent", "before", FAILED, "stage", "timeout", request=S),
+    _r("stage_silent", "upload", FAILED, "stage", "timeout", request=S),
+    _r("stage_silent", "armed", FAILED, "stage", "timeout", request=M),
+    _r("stage_silent", "acquiring", DEGRADED, "stage", "timeout", request=S),
+    _r("stage_silent", "finishing", DEGRADED, "stage", "timeout", request=S),
+    *(_r("stage_garbage", p, RECOVERED, request=M if p == "armed" else S)
+      for p in ("before", "upload", "armed", "acquiring", "finishing")),
+    *(_r(f, p, FAILED, "stage", flag, request=M if p == "armed" else S)
+      for f, flag in (("stage_stall", "FS"), ("stage_limit", "WL")) for p in ("before", "armed")),
+    *(_r(f, p, DEGRADED, "stage", flag, request=S)
+      for f, flag in (("stage_stall", "FS"), ("stage_limit", "WL")) for p in ("acquiring", "finishing")),
 )
 
-#: which DMD start a phase is: track = preflight, acquisition; monitor = preflight,
-#: background, armed (looping), acquisition
-_START = {"acquiring": 2, "armed": 3}
+#: where a recovered row's event is logged in the run's events
+EVIDENCE = {"usb_stall": "dmd: USB transfers retried", "usb_timeout": "dmd: USB transfers retried",
+            "stage_garbage": "stage: garbage lines skipped"}
 
 
-def injector(row: Row, log: list[str]):
-    """``on_bench`` for ``row``: arms the fault on each bench the run opens."""
+def rows(full: bool = False) -> list[Row]:
+    return [r for r in ROWS if full or not r.full_only]
 
-    def on_bench(bench) -> None:
-        attach = bench.attach_dmd
 
-        def attach_and_arm(fake) -> None:
-            attach(fake)
-            if row.phase == "upload":  # bulk transfer 6: the first upload write (after identify etc.)
-                k = 6
-                {"dmd_unplug": fake.unplug_at, "usb_stall": fake.stall_at,
-                 "usb_timeout": fake.timeout_at}[row.fault](k)
-                log.append(f"{row.fault} armed at transfer {k}")
+# ------------------------------------------------------------------ requests
+def full_entry_volts(bench_cfg: dict) -> float:
+    """Background-subtracted volts with the whole object in the FOV (all mirrors on)."""
+    from fsitrack.sim.bench import Bench
 
-        bench.attach_dmd = attach_and_arm
-        started = bench.dmd_started
-        count = [0]
+    sc = Bench.from_config(bench_cfg).scene
+    h, w = sc.obj.shape
+    return bench_cfg["photodiode"]["alpha"] * float(sc.obj.sum() - (sc.background[:h, :w] * sc.mask).sum())
 
-        def started_and_inject(schedule) -> None:
-            started(schedule)
-            count[0] += 1
-            # the emulator plans a move when it is commanded: a stall/limit position must be armed
-            # before the pass starts (at the pre-flight), the pass then meets it mid-acquisition
-            when = 1 if row.fault in ("stage_stall", "stage_limit") and row.phase == "acquiring" \
-                else _START.get(row.phase)
-            if count[0] != when:
-                return
-            t, f = schedule.t0 + 0.005, bench.faults
-            if row.fault == "dmd_unplug":
-                f.unplug_dmd(at=t)
-            elif row.fault == "daq_overflow":
-                f.daq.stall(at=t, seconds=30.0)
-            elif row.fault == "daq_stall":
-                f.daq.stall(at=t, seconds=1.0)
-            elif row.fault == "sync_missing":
-                f.drop_sync(t, t + 60.0)
-            elif row.fault == "daq_removed":
-                f.remove_daq(at=t)
-            elif row.fault == "stage_silent":
-                f.stage.silence()
-            elif row.fault == "stage_garbage":
-                f.stage.inject_garbage(b"\x00\xff\xfe line noise\r\n")
-            elif row.fault == "stage_stall":
-                f.stage.stall_at(_stall_mm(row))
-            elif row.fault == "stage_limit":
-                f.stage.limit_hit_at(_stall_mm(row))
+
+def requests(bench_cfg: dict, M: int, frames: int = FRAMES) -> dict[str, dict]:
+    """The run.start parameters of each kind of row.
+
+    ``stage``: a 6 mm pass at 20 mm/s that outlasts the acquisition (so a stage fault
+    can strike while finishing).  ``monitor``: the object carried in while armed.
+    ``--full``'s overflow row needs a run longer than the DAQ's 2 s buffer: 8000 frames."""
+    thr = 0.95 * abs(full_entry_volts(bench_cfg))
+    none = {"kind": "none"}
+    return {
+        "track": {"mode": "track", "frames": frames, "steps": 4, "timeout_s": 120.0, "stage": none},
+        "long": {"mode": "track", "frames": 8000, "steps": 4, "timeout_s": 120.0, "stage": none},
+        "stage": {"mode": "track", "frames": frames, "steps": 4, "timeout_s": 120.0,
+                  "stage": {"kind": "single_pass", "start_mm": 16.0, "end_mm": 22.0, "speed_mm_s": 20.0,
+                            "log_hz": 200.0, "lead_s": 0.05}},
+        "monitor": {"mode": "monitor", "frames": frames, "steps": 3, "arm_timeout_s": 5.0, "timeout_s": 120.0,
+                    "threshold": {"value": thr, "unit": "V", "consecutive": 20},
+                    "stage": {"kind": "single_pass", "start_mm": 0.0, "end_mm": 40.0 * M / 32,
+                              "speed_mm_s": 40.0, "lead_s": 0.0}},
+    }
+
+
+# ------------------------------------------------------------------ the daemon
+@dataclass
+class Matrix:
+    """One daemon on a config of its own, and what the rows need to run on it."""
+
+    workdir: Path
+    M: int
+    cfg: Path
+    daemon: Any
+    store: RunStore
+    requests: dict[str, dict]
+
+    @classmethod
+    def start(cls, workdir: Path, M: int = 32) -> Matrix:
+        from harness import DaemonProcess
+        from test_faults_process import write_config
+
+        from fsitrack.service.config import load_config
+
+        cfg = write_config(workdir, M)
+        bench_cfg = load_config(cfg).to_bench_dict()
+        d = DaemonProcess(cfg, wait=WAIT)
+        return cls(workdir, M, cfg, d, RunStore(cfg.parent / "state"), requests(bench_cfg, M))
+
+    def close(self) -> None:
+        self.daemon.stop()
+
+
+def arm_device(m: Matrix, row: Row) -> Callable[[], None]:
+    """A device fault: armed over the socket for the next run (one-shot: nothing to undo)."""
+    m.daemon.call("sim.fault", fault=row.fault, phase=row.phase)
+    return lambda: None
+
+
+#: row.kind -> arm(matrix, row) -> undo(); storage faults register theirs here
+ARMERS: dict[str, Callable[[Matrix, Row], Callable[[], None]]] = {"device": arm_device}
+
+
+def one_run(m: Matrix, params: dict) -> dict:
+    """``run.start`` over the socket, ``status`` polled until the run has closed, what it left."""
+    from fsitrack.service.rpc import RpcError
+
+    out: dict[str, Any] = {"polls": 0, "unanswered": 0, "run_id": None}
+    try:
+        with m.daemon.client(timeout=WAIT) as c:
+            try:
+                out["run_id"] = c.call("run.start", **params)["run_id"]
+            except RpcError as e:  # refused before a run existed
+                out["result"] = {"status": "failed", "reason": e.message, "refused": True}
+                return out
+            deadline = time.monotonic() + WAIT
+            while time.monotonic() < deadline:
+                s = c.call("status")
+                out["polls"] += 1
+                last = s.get("last_result") or {}
+                if s["state"] == "idle" and last.get("run_id") == out["run_id"]:
+                    out["result"] = last
+                    break
+                time.sleep(0.02)
             else:
-                raise ValueError(row.fault)
-            log.append(f"{row.fault} injected at start {count[0]} (t={t:.4f})")
-
-        bench.dmd_started = started_and_inject
-
-    return on_bench
-
-
-def _stall_mm(row: Row) -> float:
-    return 2.0 if row.phase == "armed" else 18.0  # reached mid-acquisition (the pass starts at 16 mm)
+                out["result"] = {"status": "timeout", "reason": f"not closed within {WAIT} s"}
+            out["info"] = c.call("runs.get", run_id=out["run_id"])
+    except (OSError, RpcError) as e:  # the daemon stopped answering
+        out["unanswered"] += 1
+        out.setdefault("result", {"status": "no answer", "reason": f"{type(e).__name__}: {e}"})
+    return out
 
 
-def request(row: Row, cfg: dict, frames: int) -> runs.RunRequest:
-    if row.phase == "armed":
-        thr = 0.95 * abs(full_entry_volts(cfg))
-        return runs.RunRequest(mode="monitor", frames=frames, steps=3, arm_timeout_s=5.0,
-                               threshold=runs.Threshold(value=thr, unit="V", consecutive=20),
-                               stage=runs.StageProgram(kind="single_pass", start_mm=0, end_mm=40,
-                                                       speed_mm_s=40, lead_s=0.0))
-    stage = runs.StageProgram()
-    if row.stage:
-        stage = runs.StageProgram(kind="single_pass", start_mm=16, end_mm=22, speed_mm_s=20, log_hz=200)
-    return runs.RunRequest(mode="track", frames=frames, steps=4, timeout_s=60.0, stage=stage)
+def reconstruct(m: Matrix, run_id: str) -> dict:
+    """``fsitrack reconstruct RUN --json`` (the CLI's entry point, in-process) into a scratch dir."""
+    from test_faults_process import reconstruct as cli_reconstruct
 
-
-class CountingStore(RunStore):
-    """A RunStore that counts the samples handed to each run's writer (to measure losses)."""
-
-    def __init__(self, *a: Any, **kw: Any) -> None:
-        super().__init__(*a, **kw)
-        self.appended: dict[str, int] = {}
-
-    def create_run(self, *a: Any, **kw: Any):
-        w = super().create_run(*a, **kw)
-        self.appended[w.run_id] = 0
-        append = w.append_samples
-
-        def counted(first_index: int, values) -> None:
-            append(first_index, values)
-            self.appended[w.run_id] += int(np.asarray(values).size)
-
-        w.append_samples = counted
-        return w
-
-
-def manager(state: Path, M: int, on_bench=None) -> tuple[runs.RunManager, CountingStore]:
-    from fsitrack.sim.zaber_emulator import EmulatorSettings
-
-    factory = rigs.sim_rig_factory(
-        bench_config(M), stage_config={"max_speed_mm_s": 300.0, "max_accel_mm_s2": 5000.0, "timeout_s": 0.25},
-        emulator_settings=EmulatorSettings(max_speed_limit_mm_s=300.0, accel_mm_s2=5000.0),
-        on_bench=on_bench, dmd_timeout_s=0.2)
-    store = CountingStore(state / "state")
-    return runs.RunManager(factory, store, (M, M, 2), cache_dir=state / "cache"), store
+    rec = cli_reconstruct(m.cfg, run_id, m.workdir / "reconstructed" / run_id)
+    text = rec.stdout.strip()
+    doc = json.loads(text.splitlines()[-1]) if rec.returncode == 0 and text else {}
+    return {"rc": rec.returncode, "doc": doc, "stderr": rec.stderr[-500:]}
 
 
 def classify(result: dict) -> str:
@@ -203,80 +236,115 @@ def classify(result: dict) -> str:
     return result["status"]
 
 
-def run_row(row: Row, workdir: Path, M: int = 32, frames: int = 200) -> dict:
-    """One matrix row: the faulty run, then the next run on a healthy bench (same manager/store)."""
-    log: list[str] = []
-    warned = _Collect()
-    stage_log = logging.getLogger("fsitrack.drivers.stage.transport")
-    stage_log.addHandler(warned)
-    level, stage_log.level = stage_log.level, logging.WARNING
+def run_row(m: Matrix, row: Row) -> dict:
+    """One row: the faulty run, then the same request healthy, both over the socket."""
+    params = m.requests[row.request]
+    undo = ARMERS[row.kind](m, row)
     try:
-        return _run_row(row, workdir, M, frames, log, warned)
+        first = one_run(m, params)
     finally:
-        stage_log.removeHandler(warned)
-        stage_log.setLevel(level)
-
-
-class _Collect(logging.Handler):
-    def __init__(self) -> None:
-        super().__init__(logging.WARNING)
-        self.messages: list[str] = []
-
-    def emit(self, record: logging.LogRecord) -> None:
-        self.messages.append(record.getMessage())
-
-
-#: where a recovered row's event is logged: the run's events, or the driver's log
-EVIDENCE = {"usb_stall": "USB transfers retried", "usb_timeout": "USB transfers retried",
-            "stage_garbage": "skipping garbage line"}
-
-
-def _run_row(row: Row, workdir: Path, M: int, frames: int, log: list[str], warned: _Collect) -> dict:
-    m, store = manager(workdir, M, injector(row, log))
-    cfg = bench_config(M)
-    try:
-        run_id = m.start(request(row, cfg, frames))
-    except runs.RunRefused as e:  # refused at preparing: nothing acquired
-        result, run_id = {"status": "failed", "reason": str(e)}, None
-    else:
-        result = m.wait(120)
-    out: dict[str, Any] = {"row": row, "result": result, "injected": log, "run_id": run_id,
-                           "outcome": classify(result)}
-    samples = store.read_samples(run_id) if run_id else np.empty(0)
-    out["samples"] = samples
-    out["appended"] = store.appended.get(run_id, 0)
-    out["samples_lost"] = out["appended"] - samples.size
-    out["finite"] = bool(np.all(np.isfinite(samples)))
-    out["events"] = store.read_events(run_id) if run_id else []
-    out["idle"] = m.state is State.IDLE
-    # the next run, once the fault is gone: a fresh healthy bench for the same manager
-    m.open_rig = manager(workdir, M)[0].open_rig
-    m.start(request(row, cfg, frames))
-    nxt = m.wait(120)
-    out["next"] = nxt
-    out["next_ok"] = nxt["status"] == "success" and not nxt.get("degraded")
-    reason = result.get("reason", "")
-    logged = [e["message"] for e in out["events"]] + warned.messages
-    out["logged"] = row.fault not in EVIDENCE or any(EVIDENCE[row.fault] in m for m in logged)
-    if row.outcome == DEGRADED:
-        out["logged"] = any(e["kind"] == "warning" and e["fields"].get("degraded") for e in out["events"])
-    held = out["outcome"] == row.outcome and out["samples_lost"] == 0 and out["finite"] and out["idle"] \
-        and out["next_ok"] and bool(log) and out["logged"]
-    if row.outcome == FAILED:
-        held = held and reason.lower().startswith(row.device) and row.cause.lower() in reason.lower()
-    out["held"] = held
+        undo()
+    armed = m.daemon.call("sim.fault") if row.kind == "device" else {}
+    nxt = one_run(m, params)
+    out = evaluate(m, row, first, nxt)
+    last = armed.get("last") or {}
+    out["injected"] = last.get("injected", []) if last.get("run_id") == first["run_id"] else []
+    out["daemon_alive"] = (first["unanswered"] == 0 and nxt["unanswered"] == 0
+                           and m.daemon.proc.poll() is None)
+    out["held"] = _held(row, out)
     return out
 
 
+def evaluate(m: Matrix, row: Row, first: dict, nxt: dict) -> dict:
+    """What a row's two runs left: outcome, reason, samples against what was accepted, events."""
+    result = first["result"]
+    run_id = first["run_id"]
+    out: dict[str, Any] = {"row": row, "result": result, "run_id": run_id, "outcome": classify(result),
+                           "polls": first["polls"], "next": nxt["result"]}
+    info = first.get("info") or {}
+    stop = info.get("stop") or {}
+    plan = (info.get("manifest") or {}).get("plan") or {}
+    samples = m.store.read_samples(run_id) if run_id else np.empty(0)
+    out["samples"] = int(samples.size)
+    out["accepted"] = int(stop.get("samples_accepted", 0))
+    out["written"] = int(stop.get("samples_written", -1))
+    out["samples_lost"] = out["accepted"] - out["samples"]
+    out["finite"] = bool(np.all(np.isfinite(samples)))
+    out["events"] = m.store.read_events(run_id) if run_id else []
+    ppf = int(plan.get("patterns_per_frame", 1))
+    out["complete"] = out["samples"] == plan.get("length")  # every sample the plan displays
+    if out["samples"] >= ppf:
+        rec = reconstruct(m, run_id)
+        out["reconstruct"] = rec
+        out["reconstruct_ok"] = rec["rc"] == 0 and rec["doc"].get("samples") == out["samples"]
+    else:  # not one frame: nothing to reconstruct
+        out["reconstruct_ok"] = None
+    out["next_ok"] = nxt["result"].get("status") == "success" and not nxt["result"].get("degraded")
+    nxt_samples = m.store.read_samples(nxt["run_id"]) if nxt["run_id"] else np.empty(0)
+    # the fast bench is deterministic: a run whose light the fault did not change (no stage
+    # motion) stored exactly the start of what the healthy run of the same request stores
+    out["prefix"] = samples.size <= nxt_samples.size and np.array_equal(samples, nxt_samples[: samples.size])
+    messages = [e["message"] for e in out["events"]]
+    out["logged"] = row.fault not in EVIDENCE or any(EVIDENCE[row.fault] in s for s in messages)
+    return out
+
+
+def _held(row: Row, out: dict) -> bool:
+    result, reason = out["result"], out["result"].get("reason", "")
+    ok = (out["outcome"] == row.outcome and out["samples_lost"] == 0 and out["written"] == out["samples"]
+          and out["finite"] and out["reconstruct_ok"] is not False and out["daemon_alive"]
+          and out["next_ok"] and bool(out["injected"]) and out["logged"])
+    if row.request == "track":
+        ok = ok and out["prefix"]
+    if row.outcome == FAILED:
+        ok = ok and reason.startswith(f"{row.device}:") and row.cause.lower() in reason.lower()
+    else:
+        ok = ok and (out["complete"] or row.request == "monitor")
+    if row.outcome == DEGRADED:
+        flag = result.get("degraded", "")
+        ok = ok and flag.startswith(row.device) and row.cause.lower() in flag.lower()
+        ok = ok and (("while finishing" in flag) == (row.phase == "finishing"))
+    return bool(ok)
+
+
+# ------------------------------------------------------------------ in-process (no daemon)
+def run_row_inprocess(row: Row, workdir: Path, M: int = 32) -> dict:
+    """The same row in this process: the daemon's ``Service`` (the same fault arming, rigs and run
+    manager) without the socket.  Returns the faulty run's result, samples and events, and the
+    next (healthy) run's result and samples."""
+    from test_faults_process import write_config
+
+    from fsitrack.service.config import load_config
+    from fsitrack.service.service import Service
+
+    cfg = load_config(write_config(workdir, M))
+    svc = Service(cfg, cache_dir=workdir / "cache")
+    params = requests(cfg.to_bench_dict(), M)[row.request]
+    runs = []
+    for fault in (True, False):
+        if fault:
+            svc.sim_fault(row.fault, row.phase)
+        run_id = svc.run_start(params)["run_id"]
+        runs.append((run_id, svc.manager.wait(WAIT)))
+    (run_id, result), (next_id, nxt) = runs
+    last = svc.faults.last or {}
+    samples = svc.store.read_samples(run_id)
+    return {"row": row, "run_id": run_id, "result": result, "outcome": classify(result), "next": nxt,
+            "injected": last.get("injected", []) if last.get("run_id") == run_id else [],
+            "samples": samples, "samples_lost": svc.store.get(run_id).stop["samples_accepted"] - samples.size,
+            "events": svc.store.read_events(run_id), "next_samples": svc.store.read_samples(next_id)}
+
+
+# ------------------------------------------------------------------ the table
 def table(results: list[dict]) -> str:
-    head = f"{'fault':<14} {'phase':<10} {'runs':>4}  {'expected':<9} {'got':<9} {'as expected':<11} " \
-           f"{'lost':>4}  {'idle+reusable':<13} {'next ok':<7}"
+    head = (f"{'fault':<14} {'phase':<10} {'runs':>4}  {'expected':<9} {'got':<9} {'as expected':<11} "
+            f"{'lost':>4}  {'daemon alive':<12} {'next ok':<7}")
     lines = [head, "-" * len(head)]
     for r in results:
         row = r["row"]
         lines.append(f"{row.fault:<14} {row.phase:<10} {2:>4}  {row.outcome:<9} {r['outcome']:<9} "
                      f"{'yes' if r['held'] else 'NO':<11} {r['samples_lost']:>4}  "
-                     f"{'yes' if r['idle'] else 'NO':<13} {'yes' if r['next_ok'] else 'NO':<7}")
+                     f"{'yes' if r['daemon_alive'] else 'NO':<12} {'yes' if r['next_ok'] else 'NO':<7}")
     return "\n".join(lines)
 
 
@@ -285,18 +353,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--full", action="store_true", help="128 x 128 FOV (default 32 x 32)")
     ap.add_argument("--kills", type=int, default=0, help="also N SIGKILLs through the daemon")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--only", default=None, help="run the rows whose id (fault@phase) contains this")
     a = ap.parse_args(argv)
     logging.getLogger().setLevel(logging.ERROR)
     M = 128 if a.full else 32
     results = []
     with tempfile.TemporaryDirectory() as tmp:
-        for i, row in enumerate(ROWS):
-            results.append(run_row(row, Path(tmp) / f"row{i}", M=M))
+        m = Matrix.start(Path(tmp), M)
+        try:
+            for row in rows(a.full):
+                if a.only is None or a.only in row.id:
+                    results.append(run_row(m, row))
+        finally:
+            m.close()
     print(table(results))
     summary = {"rows": len(results), "held": sum(r["held"] for r in results),
                "samples_lost": sum(r["samples_lost"] for r in results)}
     if a.kills:
-        sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "reliability"))
         import test_faults_process as proc
 
         with tempfile.TemporaryDirectory() as tmp:

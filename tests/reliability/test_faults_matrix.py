@@ -1,18 +1,15 @@
-"""The fault matrix at the RunManager level, on the fast simulated bench (in-process).
+"""The fault matrix in-process, and the promises around it that need no daemon.
 
-Each row injects one device fault at one phase on its run's fresh bench (through
-``sim_rig_factory(..., on_bench=...)``) and checks the designed outcome:
+The whole matrix (every fault at every phase it can reach, ``bench/reliability.py``'s
+``ROWS``) runs through the daemon's socket in ``test_faults_daemon.py``.  Here:
 
-* recovered — a transient a bounded retry (or a buffer) absorbs: the run succeeds and
-  the event is logged (run events, or the driver's log);
-* degraded — a non-essential part is lost (the stage, while acquiring): the run goes
-  on, closes ``success`` flagged ``degraded`` with the reason, without ground truth
-  when the position logger died;
-* failed — anything else: ``failed`` with a reason naming the device and the cause.
-
-For every row: every sample handed to storage is readable back and finite, the manager
-is idle again, and the next run on a healthy bench succeeds.  The rows and the runner
-live in ``bench/reliability.py`` (the bench script prints the same matrix as a table).
+* every fault x phase pair is either a row of the matrix or one of the pairs that
+  cannot occur (``fsitrack.sim.faults.UNREACHABLE``, each with its reason);
+* the finishing rows in-process, through the daemon's ``Service`` without the socket
+  (``run_row_inprocess``: the same ``FaultArming``): a device lost after the last sample
+  degrades a complete run, never fails it;
+* the samples of a run cut short by the DMD are an exact prefix of the next, healthy
+  run's (the fast bench is deterministic: no sample altered, none shifted).
 """
 
 from __future__ import annotations
@@ -24,45 +21,52 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from fsitrack.sim import faults
+
 _PATH = Path(__file__).resolve().parents[2] / "bench" / "reliability.py"
 _spec = importlib.util.spec_from_file_location("_fsitrack_reliability", _PATH)
 R = sys.modules.setdefault(_spec.name, importlib.util.module_from_spec(_spec))
 _spec.loader.exec_module(R)
 
+FINISHING = [r for r in R.rows() if r.phase == "finishing"]
 
-@pytest.mark.parametrize("row", R.ROWS, ids=[r.id for r in R.ROWS])
-def test_fault_row(row, tmp_path):
-    out = R.run_row(row, tmp_path, M=32, frames=200)
+
+def test_every_fault_at_every_phase_is_a_row_or_cannot_occur():
+    rows = {(r.fault, r.phase) for r in R.rows(full=True)}
+    for name, fault in faults.FAULTS.items():
+        for phase in faults.PHASES:
+            if (name, phase) in faults.UNREACHABLE:
+                assert (name, phase) not in rows and phase not in fault.phases
+                with pytest.raises(ValueError, match="cannot occur"):
+                    faults.check(name, phase)
+            else:
+                assert (name, phase) in rows, f"{name}@{phase} can occur but is not in the matrix"
+                faults.check(name, phase)
+    with pytest.raises(ValueError, match="unknown fault"):
+        faults.check("dmd_on_fire", "before")
+
+
+@pytest.mark.parametrize("row", FINISHING, ids=[r.id for r in FINISHING])
+def test_finishing_row_in_process(row, tmp_path):
+    out = R.run_row_inprocess(row, tmp_path)
     result = out["result"]
     assert out["injected"], "the fault was never injected: the row tests nothing"
     assert out["outcome"] == row.outcome, result
-    if row.outcome == R.FAILED:
-        reason = result["reason"]
-        assert reason.startswith(f"{row.device}:"), reason
-        assert row.cause.lower() in reason.lower(), reason
-    elif row.outcome == R.DEGRADED:
-        assert "stage" in result["degraded"]
-        if row.fault == "stage_silent":  # the position logger died: no ground truth
-            assert "tracking_rmse_px" not in result
-    assert out["logged"], [e["message"] for e in out["events"]]
-    # nothing handed to storage is lost, and what is there is finite
     assert out["samples_lost"] == 0
-    assert out["finite"]
-    if row.phase == "acquiring" and row.outcome != R.FAILED:
-        assert out["samples"].size == 200 * 10
-    assert out["idle"]
+    assert out["samples"].size == R.FRAMES * 10  # every sample of the complete run
+    if row.outcome == R.DEGRADED:
+        assert result["degraded"].startswith(row.device) and "while finishing" in result["degraded"]
+        warned = [e for e in out["events"] if e["kind"] == "warning" and e["fields"].get("degraded")]
+        assert warned and all(e["fields"]["device"] == row.device for e in warned)
     assert out["next"]["status"] == "success" and not out["next"].get("degraded"), out["next"]
 
 
 def test_samples_of_a_failed_run_are_a_prefix_of_a_clean_run(tmp_path):
-    """The DMD pulled mid-acquisition: what was stored is exactly the start of what a clean run
-    on the same seeded bench records (no sample altered, none shifted)."""
-    row = next(r for r in R.ROWS if r.id == "dmd_unplug@acquiring")
-    failed = R.run_row(row, tmp_path / "a", M=32, frames=200)
-    clean, store = R.manager(tmp_path / "b", 32)
-    run_id = clean.start(R.request(row, R.bench_config(32), 200))
-    assert clean.wait(120)["status"] == "success"
-    full = store.read_samples(run_id)
-    part = failed["samples"]
-    assert 0 < part.size < full.size
+    """The DMD pulled mid-acquisition: what was stored is exactly the start of what the next,
+    healthy run of the same request on the same seeded bench records."""
+    row = next(r for r in R.rows() if r.id == "dmd_unplug@acquiring")
+    out = R.run_row_inprocess(row, tmp_path)
+    assert out["result"]["status"] == "failed"
+    part, full = out["samples"], out["next_samples"]
+    assert 0 < part.size < full.size == R.FRAMES * 10
     np.testing.assert_array_equal(part, full[: part.size])

@@ -58,13 +58,17 @@ REQUEST = {"mode": "track", "frames": 514, "steps": 4,
                      "legs": 20}}
 
 
-def write_config(tmp: Path) -> Path:
-    """The shipped sim config with its state under ``tmp`` and a 32 x 32 FOV (small, fast plans)."""
+def write_config(tmp: Path, M: int = 32) -> Path:
+    """The shipped sim config with its state under ``tmp`` and a 32 x 32 FOV (small, fast plans);
+    ``M=128`` keeps the shipped 128 x 128."""
     text = default_config_path().read_text()
+    shrink = [("M = 128 ", "M = 32 "), ("N = 128 ", "N = 32 "),
+              ("object_size_px = 24", "object_size_px = 10"),
+              ("offset_px = [-40.0, 52.0]", "offset_px = [-40.0, 10.0]")]
+    if M not in (32, 128):
+        raise ValueError(f"M = {M}: 32 (shrunk) or 128 (as shipped)")
     for old, new in [('state_dir = "~/.local/state/fsitrack"', f'state_dir = "{tmp / "state"}"'),
-                     ("M = 128 ", "M = 32 "), ("N = 128 ", "N = 32 "),
-                     ("object_size_px = 24", "object_size_px = 10"),
-                     ("offset_px = [-40.0, 52.0]", "offset_px = [-40.0, 10.0]")]:
+                     *(shrink if M == 32 else [])]:
         assert old in text, old
         text = text.replace(old, new, 1)
     cfg = tmp / "sim.toml"
@@ -118,18 +122,19 @@ def kill_series(tmp: Path, n: int, seed: int = SEED) -> list[dict]:
     return [c.result() for c in checks]
 
 
-def reconstruct(cfg: Path, run_id: str) -> subprocess.CompletedProcess:
-    """``fsitrack reconstruct RUN --json``: the CLI's own entry point, in-process (an interpreter
-    start per kill would double the series' time; the command code is the same)."""
+def reconstruct(cfg: Path, run_id: str, out_dir: Path | None = None) -> subprocess.CompletedProcess:
+    """``fsitrack reconstruct RUN --json [--out DIR]``: the CLI's own entry point, in-process (an
+    interpreter start per kill would double the series' time; the command code is the same)."""
     import contextlib
     import io
 
     from fsitrack.cli import main
 
     out, err = io.StringIO(), io.StringIO()
+    where = [] if out_dir is None else ["--out", str(out_dir)]
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         try:
-            rc = main(["reconstruct", run_id, "--json", "--config", str(cfg)])
+            rc = main(["reconstruct", run_id, "--json", "--config", str(cfg), *where])
         except SystemExit as e:
             rc = e.code
     return subprocess.CompletedProcess(["fsitrack", "reconstruct", run_id], rc or 0, out.getvalue(),
