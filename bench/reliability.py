@@ -176,14 +176,30 @@ class Matrix:
         self.daemon.stop()
 
 
-def arm_device(m: Matrix, row: Row) -> Callable[[], None]:
+@dataclass
+class Armed:
+    """A row's fault in place for its run: ``undo()`` removes it once the run closed (the next run
+    must be healthy); ``injected(run_id)`` says what was done to that run (empty: nothing, the row
+    tested nothing)."""
+
+    undo: Callable[[], None]
+    injected: Callable[[str | None], list[str]]
+
+
+def arm_device(m: Matrix, row: Row) -> Armed:
     """A device fault: armed over the socket for the next run (one-shot: nothing to undo)."""
     m.daemon.call("sim.fault", fault=row.fault, phase=row.phase)
-    return lambda: None
+
+    def injected(run_id: str | None) -> list[str]:
+        last = m.daemon.call("sim.fault").get("last") or {}
+        return list(last.get("injected", [])) if run_id and last.get("run_id") == run_id else []
+
+    return Armed(lambda: None, injected)
 
 
-#: row.kind -> arm(matrix, row) -> undo(); storage faults register theirs here
-ARMERS: dict[str, Callable[[Matrix, Row], Callable[[], None]]] = {"device": arm_device}
+#: row.kind -> arm(matrix, row) -> Armed; storage faults (disk full, state dir gone or
+#: read-only) register theirs here and add their rows to ROWS
+ARMERS: dict[str, Callable[[Matrix, Row], Armed]] = {"device": arm_device}
 
 
 def one_run(m: Matrix, params: dict) -> dict:
@@ -239,16 +255,16 @@ def classify(result: dict) -> str:
 def run_row(m: Matrix, row: Row) -> dict:
     """One row: the faulty run, then the same request healthy, both over the socket."""
     params = m.requests[row.request]
-    undo = ARMERS[row.kind](m, row)
+    armed = ARMERS[row.kind](m, row)
     try:
         first = one_run(m, params)
+        injected = armed.injected(first["run_id"])
     finally:
-        undo()
-    armed = m.daemon.call("sim.fault") if row.kind == "device" else {}
+        armed.undo()
     nxt = one_run(m, params)
     out = evaluate(m, row, first, nxt)
-    last = armed.get("last") or {}
-    out["injected"] = last.get("injected", []) if last.get("run_id") == first["run_id"] else []
+    out["injected"] = injected
+    out["runs"] = sum(1 for r in (first, nxt) if r["run_id"])
     out["daemon_alive"] = (first["unanswered"] == 0 and nxt["unanswered"] == 0
                            and m.daemon.proc.poll() is None)
     out["held"] = _held(row, out)
@@ -342,7 +358,7 @@ def table(results: list[dict]) -> str:
     lines = [head, "-" * len(head)]
     for r in results:
         row = r["row"]
-        lines.append(f"{row.fault:<14} {row.phase:<10} {2:>4}  {row.outcome:<9} {r['outcome']:<9} "
+        lines.append(f"{row.fault:<14} {row.phase:<10} {r['runs']:>4}  {row.outcome:<9} {r['outcome']:<9} "
                      f"{'yes' if r['held'] else 'NO':<11} {r['samples_lost']:>4}  "
                      f"{'yes' if r['daemon_alive'] else 'NO':<12} {'yes' if r['next_ok'] else 'NO':<7}")
     return "\n".join(lines)

@@ -123,7 +123,6 @@ class Injector:
         self._done = False
         self._acquisition: int | None = None  # patterns the acquisition shows, once it started
         self._bench: Any = None
-        self._rig: Any = None
 
     # -------------------------------------------------------------- hooks
     def observe(self, event: dict) -> None:
@@ -155,7 +154,6 @@ class Injector:
 
     def on_rig(self, rig: Any) -> None:
         """``rig`` is the :class:`~fsitrack.sim.bench.SimRig` (fakes attached, drivers open)."""
-        self._rig = rig
         if self.phase == "before":
             self._inject(None)
         if self.phase != "finishing":
