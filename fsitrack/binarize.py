@@ -54,109 +54,114 @@ WEIGHTS = np.array(
     dtype=np.float32,
 )
 
-#: Patterns dithered side by side in one group: independent error chains fill
-#: the SIMD lanes, since one chain alone is bound by its loop-carried latency.
-GROUP = 8
+#: Patterns dithered side by side in one group.  One error chain alone is bound
+#: by its loop-carried latency; a compile-time lane count lets LLVM vectorize
+#: the lane loops (64 float32 lanes = 8 AVX2 registers of independent chains).
+GROUP = 64
 
 
-@numba.njit(cache=True, fastmath=True)
-def _diffuse_rows(vals, cur, nxt, carry, bits, w):
-    """Binarize one mirror row of ``P`` patterns side by side.
+@numba.njit(cache=True, inline="always")
+def _diffuse_rows(vals, cur, nxt, bits, w):
+    """Binarize one mirror row of ``GROUP`` patterns side by side.
 
-    ``vals`` is ``(W, P)`` grayscale; ``cur`` holds the error pushed into this
-    row from the one above and ``nxt`` receives the error for the row below,
-    both ``(W + 2, P)`` with mirror ``X`` at index ``X + 1``; the error to the
-    right travels in ``carry``.  ``bits`` ``(W, P)`` receives 0/1.  Every cell
-    of ``nxt`` from index 2 on is first written by ``=``, so it needs no
-    clearing between rows.
+    ``vals`` is ``(W, GROUP)`` grayscale; ``cur`` holds the error pushed into
+    this row from the one above and ``nxt`` receives the error for the row
+    below, both ``(W + 2, GROUP)`` with mirror ``X`` at index ``X + 1``.  The
+    error to the right travels in ``carry``; the error a mirror receives from
+    below-right, below and below-left is summed once, in that order, from the
+    last three errors kept per lane, so ``nxt`` is written and never read here.
+    ``bits`` ``(W, GROUP)`` receives 0/1.
     """
-    W, P = vals.shape
+    W = vals.shape[0]
     w_r, w_bl, w_b, w_br = w[0], w[1], w[2], w[3]
-    for p in range(P):
-        carry[p] = 0.0
-        nxt[0, p] = 0.0
-        nxt[1, p] = 0.0
+    carry = np.zeros(GROUP, np.float32)
+    e1 = np.zeros(GROUP, np.float32)  # error of mirror X - 1
+    e2 = np.zeros(GROUP, np.float32)  # error of mirror X - 2
     for X in range(W):
-        for p in range(P):
+        for p in range(GROUP):
             v = vals[X, p] + cur[X + 1, p] + carry[p]
             bit = np.float32(v >= np.float32(0.5))
             e = v - bit
             carry[p] = w_r * e
-            nxt[X, p] += w_bl * e
-            nxt[X + 1, p] += w_b * e
-            nxt[X + 2, p] = w_br * e
+            nxt[X, p] = (w_br * e2[p] + w_b * e1[p]) + w_bl * e  # mirror X - 1 of the next row
+            e2[p] = e1[p]
+            e1[p] = e
             bits[X, p] = bit
+    for p in range(GROUP):
+        nxt[W, p] = w_br * e2[p] + w_b * e1[p]
+        nxt[W + 1, p] = w_br * e1[p]
 
 
-@numba.njit(cache=True)
-def _pack_rows(bits, msb_first, out, Y):
-    """Pack ``bits`` ``(W, P)`` into row ``Y`` of ``out`` ``(P, H, ceil(W/8))``;
-    a partial last byte is zero-filled."""
-    W, P = bits.shape
-    for j in range(W >> 3):
-        for p in range(P):
-            acc = 0
-            for i in range(8):
-                shift = 7 - i if msb_first else i
-                acc |= np.int64(bits[8 * j + i, p]) << shift
-            out[p, Y, j] = acc
-    rem = W & 7
-    if rem:
-        j = W >> 3
-        for p in range(P):
-            acc = 0
-            for i in range(rem):
-                shift = 7 - i if msb_first else i
-                acc |= np.int64(bits[8 * j + i, p]) << shift
-            out[p, Y, j] = acc
+@numba.njit(cache=True, inline="always")
+def _pack_rows(bits, msb_first, acc, out, Y):
+    """Pack ``bits`` ``(W, GROUP)`` into row ``Y`` of ``out`` ``(GROUP, H, ceil(W/8))``;
+    a partial last byte is zero-filled.  ``acc`` ``(ceil(W/8), GROUP)`` float32 is
+    scratch: bytes are summed as exact small floats lane by lane (vectorizable),
+    then written out one pattern row at a time."""
+    W = bits.shape[0]
+    nb = acc.shape[0]
+    for j in range(nb):
+        for p in range(GROUP):
+            acc[j, p] = 0.0
+        for i in range(min(8, W - 8 * j)):
+            wt = np.float32(1 << (7 - i)) if msb_first else np.float32(1 << i)
+            for p in range(GROUP):
+                acc[j, p] += bits[8 * j + i, p] * wt
+    for p in range(out.shape[0]):
+        for j in range(nb):
+            out[p, Y, j] = np.uint8(acc[j, p])
 
 
 @numba.njit(cache=True)
 def _dither_group(gray, w, msb_first, out):
-    """Dither ``(H, W, P)`` grayscale into packed ``(P, H, W/8)``."""
-    H, W, P = gray.shape
-    err = np.zeros((2, W + 2, P), dtype=np.float32)
-    carry = np.zeros(P, dtype=np.float32)
-    bits = np.empty((W, P), dtype=np.float32)
+    """Dither one ``(H, W)`` grayscale image (lane 0 of a group) into packed ``(1, H, ceil(W/8))``."""
+    H, W = gray.shape
+    vals = np.zeros((W, GROUP), dtype=np.float32)
+    err = np.zeros((2, W + 2, GROUP), dtype=np.float32)
+    bits = np.empty((W, GROUP), dtype=np.float32)
+    acc = np.empty(((W + 7) >> 3, GROUP), dtype=np.float32)
     for Y in range(H):
-        _diffuse_rows(gray[Y], err[Y % 2], err[1 - Y % 2], carry, bits, w)
-        _pack_rows(bits, msb_first, out, Y)
+        for X in range(W):
+            vals[X, 0] = gray[Y, X]
+        _diffuse_rows(vals, err[Y % 2], err[1 - Y % 2], bits, w)
+        _pack_rows(bits, msb_first, acc, out, Y)
 
 
 @numba.njit(cache=True)
 def _fourier_group(kx, ky, ph, M, N, u, w, msb_first, out):
     """Eq. (1) evaluated per FOV pixel, upsampled by ``u``, dithered and packed,
-    for ``P = len(kx)`` patterns side by side into ``out`` ``(P, N*u, M*u/8)``."""
-    P = kx.shape[0]
+    for ``GROUP`` patterns side by side into ``out`` ``(GROUP, N*u, M*u/8)``."""
     W = M * u
     two_pi = 2.0 * np.pi
-    ca = np.empty((M, P))
-    sa = np.empty((M, P))
+    ca = np.empty((M, GROUP))
+    sa = np.empty((M, GROUP))
     for x in range(M):
-        for p in range(P):
+        for p in range(GROUP):
             a = two_pi * kx[p] * x / M + ph[p]
             ca[x, p] = np.cos(a)
             sa[x, p] = np.sin(a)
-    cb = np.empty(P)
-    sb = np.empty(P)
-    vals = np.empty((W, P), dtype=np.float32)
-    err = np.zeros((2, W + 2, P), dtype=np.float32)
-    carry = np.zeros(P, dtype=np.float32)
-    bits = np.empty((W, P), dtype=np.float32)
+    cb = np.empty(GROUP)
+    sb = np.empty(GROUP)
+    pix = np.empty(GROUP, dtype=np.float32)
+    vals = np.empty((W, GROUP), dtype=np.float32)
+    err = np.zeros((2, W + 2, GROUP), dtype=np.float32)
+    bits = np.empty((W, GROUP), dtype=np.float32)
+    acc = np.empty((W >> 3, GROUP), dtype=np.float32)
     for y in range(N):
-        for p in range(P):
+        for p in range(GROUP):
             b = two_pi * ky[p] * y / N
             cb[p] = np.cos(b)
             sb[p] = np.sin(b)
         for x in range(M):
-            for p in range(P):
-                v = np.float32(0.5 + 0.5 * (ca[x, p] * cb[p] - sa[x, p] * sb[p]))
-                for i in range(u):
-                    vals[x * u + i, p] = v
+            for p in range(GROUP):
+                pix[p] = np.float32(0.5 + 0.5 * (ca[x, p] * cb[p] - sa[x, p] * sb[p]))
+            for i in range(u):
+                for p in range(GROUP):
+                    vals[x * u + i, p] = pix[p]
         for r in range(u):
             Y = y * u + r
-            _diffuse_rows(vals, err[Y % 2], err[1 - Y % 2], carry, bits, w)
-            _pack_rows(bits, msb_first, out, Y)
+            _diffuse_rows(vals, err[Y % 2], err[1 - Y % 2], bits, w)
+            _pack_rows(bits, msb_first, acc, out, Y)
 
 
 @numba.njit(cache=True, parallel=True)
@@ -189,10 +194,8 @@ def dither(gray: np.ndarray, method: str = "sierra-lite") -> np.ndarray:
     H, W = g.shape
     # Diffuse over exactly W columns (error leaving the right edge is dropped);
     # only the packed output is rounded up to whole bytes.
-    gp = np.empty((H, W, 1), dtype=np.float32)
-    gp[:, :, 0] = g
     packed = np.empty((1, H, -(-W // 8)), dtype=np.uint8)
-    _dither_group(gp, WEIGHTS[method_code(method)], True, packed)
+    _dither_group(g.astype(np.float32), WEIGHTS[method_code(method)], True, packed)
     return np.unpackbits(packed[0], axis=-1)[:, :W]
 
 

@@ -141,8 +141,8 @@ class Plan:
 def content_digest(patterns: np.ndarray, sequence: np.ndarray) -> str:
     """SHA-256 over the packed patterns and the display sequence."""
     h = hashlib.sha256()
-    h.update(np.ascontiguousarray(patterns, dtype=np.uint8).tobytes())
-    h.update(np.ascontiguousarray(sequence, dtype="<i4").tobytes())
+    h.update(np.ascontiguousarray(patterns, dtype=np.uint8))  # the buffer itself: no copy
+    h.update(np.ascontiguousarray(sequence, dtype="<i4"))
     return h.hexdigest()
 
 
