@@ -35,13 +35,23 @@ Physics, all in bench seconds from ``bench.clock``:
 Fault injection (:class:`Faults`): ``stall`` (the host stops reading for a
 while -> overflow), ``drop_edges`` (sync edges lost in a window), ``remove_device``
 (-50405 from a bench time on).
+
+Delivery tap (sim only, for soak tests): every value ``read_analog_f64`` hands to
+the driver (partial reads of a timed-out read included) is counted and hashed per
+task; when the task is cleared, ``tap(record)`` gets one :class:`TapRecord` as a
+dict.  ``tap`` defaults to appending a JSON line to the file named by the
+environment variable ``FSITRACK_SIM_DAQ_TAP`` (how a daemon child process on the
+sim config reports what its fake DAQ delivered); unset, nothing is recorded.
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import itertools
+import json
 import math
+import os
 import re
 import threading
 from collections.abc import Callable, Iterator
@@ -259,6 +269,25 @@ class _RetriggeredRecords(_Source):
         return ready
 
 
+TAP_ENV = "FSITRACK_SIM_DAQ_TAP"
+
+
+def file_tap(path: str | os.PathLike[str]) -> Callable[[dict[str, Any]], None]:
+    """A tap appending each record as one JSON line to ``path`` (opened per record,
+    so a daemon holds no descriptor for it between tasks)."""
+
+    def tap(record: dict[str, Any]) -> None:
+        with open(path, "a", encoding="utf-8") as f:
+            f.write(json.dumps(record, sort_keys=True) + "\n")
+
+    return tap
+
+
+def samples_digest(values: np.ndarray) -> str:
+    """The tap's digest of a sample stream: sha256 of its little-endian float64 bytes."""
+    return hashlib.sha256(np.ascontiguousarray(values, dtype="<f8").tobytes()).hexdigest()
+
+
 @dataclass
 class FakeTask:
     """The recorded configuration and live state of one task (for assertions)."""
@@ -280,6 +309,9 @@ class FakeTask:
     overflowed: bool = False
     source: _Source | None = None
     pending: np.ndarray = field(default_factory=lambda: np.empty(0))
+    #: values handed to the driver by ``read_analog_f64`` (all starts), and their running sha256
+    delivered: int = 0
+    delivered_sha256: Any = field(default_factory=hashlib.sha256)
 
     @property
     def buffer_size(self) -> int:
@@ -315,6 +347,7 @@ class FakeDaqInterpreter(_Stubs):
         rearm_periods: int = 2,
         max_wait_step_s: float = 0.02,
         driver_version: tuple[int, int, int] = (24, 8, 0),
+        tap: Callable[[dict[str, Any]], None] | None = None,
     ) -> None:
         self.bench = bench
         self.device = device
@@ -328,6 +361,9 @@ class FakeDaqInterpreter(_Stubs):
         self._handles = itertools.count(1)
         self._lock = threading.RLock()
         self._driver_version = driver_version
+        if tap is None and os.environ.get(TAP_ENV):
+            tap = file_tap(os.environ[TAP_ENV])
+        self.tap = tap
 
     # --- helpers ----------------------------------------------------------------
     def _now(self) -> float:
@@ -390,7 +426,18 @@ class FakeDaqInterpreter(_Stubs):
         times, st.pending = st.pending[:n], st.pending[n:]
         self._fill(st, times, out)
         st.read_position += len(times)
+        st.delivered += len(times)
+        st.delivered_sha256.update(np.ascontiguousarray(out[: len(times)], dtype="<f8").tobytes())
         return len(times)
+
+    def _tap(self, st: FakeTask) -> None:
+        if self.tap is None:
+            return
+        timing = st.timing or {}
+        self.tap({"task": st.name, "clock": "external" if timing.get("source") else "internal",
+                  "samps_per_chan": int(timing.get("samps_per_chan", 0)), "starts": st.starts,
+                  "start_time": st.start_time, "end_time": self._now(), "samples": st.delivered,
+                  "sha256": st.delivered_sha256.hexdigest()})
 
     # --- task lifecycle ------------------------------------------------------------
     def create_task(self, session_name):
@@ -411,6 +458,8 @@ class FakeDaqInterpreter(_Stubs):
             st = self._by_handle.get(task)
             if st is not None:
                 st.running = False
+                if not st.cleared:
+                    self._tap(st)
                 st.cleared = True
 
     def hash_task_handle(self, task_handle):

@@ -132,3 +132,44 @@ def test_device_removed_raises_real_code_on_every_call(make_rig):
         with pytest.raises(DaqError) as info:
             task.ai_channels.add_ai_voltage_chan("Dev1/ai0")
         assert info.value.error_code == -201003
+
+
+# --- delivery tap (what the soak compares stored samples with) ------------------------------
+def _stream(acq):
+    values = [b.values for b in acq.blocks(timeout=30)]
+    return np.concatenate(values) if values else np.empty(0)
+
+
+def test_tap_reports_every_value_read_and_its_digest(make_rig):
+    from fsitrack.sim.daq_interpreter import samples_digest
+
+    records: list[dict] = []
+    rig = make_rig(fake_kwargs={"tap": records.append}, n_edges=5000)
+    values = _stream(rig.daq.acquire_per_pattern(20_000.0, n_patterns=5000))
+    assert values.size == 5000
+    # one record per task, written when the driver clears it (at the end of the stream)
+    [rec] = records
+    assert rec["clock"] == "external"
+    assert rec["samples"] == 5000 and rec["sha256"] == samples_digest(values)
+    assert "per_pattern" in rec["task"] and rec["end_time"] >= rec["start_time"]
+
+
+def test_tap_counts_a_read_cut_short_and_the_environment_names_a_file(make_rig, tmp_path, monkeypatch):
+    """Fewer edges than asked: the timed-out read's partial samples were delivered too."""
+    import json
+
+    from fsitrack.drivers.daq import DaqTimeout
+    from fsitrack.sim.daq_interpreter import TAP_ENV, samples_digest
+
+    path = tmp_path / "tap.jsonl"
+    monkeypatch.setenv(TAP_ENV, str(path))
+    rig = make_rig(n_edges=3100)
+    acq = rig.daq.acquire_per_pattern(20_000.0, n_patterns=5000)
+    got = []
+    with pytest.raises(DaqTimeout):
+        for b in acq.blocks(timeout=30):
+            got.append(b.values)
+    values = np.concatenate(got)
+    [rec] = [json.loads(line) for line in path.read_text().splitlines()]
+    assert rec["samples"] == values.size == 3100
+    assert rec["sha256"] == samples_digest(values)
