@@ -661,6 +661,7 @@ class RunManager:
         exits = ExitRule(M, N, req.exit_frames, exit_v, req.exit_leave_fov)
         deadline = time.monotonic() + req.timeout_s
         status, reason, use_frames = ExitStatus.SUCCESS, "all frames acquired", None
+        ended = False  # the loop ended by its own decision (exit, stop, timeout, abort), not an error
         try:
             with rig.clock.released():
                 for block in acq.blocks():
@@ -683,10 +684,29 @@ class RunManager:
                     if time.monotonic() > deadline:
                         status, reason = ExitStatus.STOPPED, f"timeout after {req.timeout_s} s"
                         break
+            ended = True
+        except Cancelled:
+            ended = True
+            raise
         finally:
             rig.dmd.stop()
             _stop_acquisition(rig, acq)
+            if ended:
+                self._drain(writer, pipe, acq)
         return status, reason, use_frames
+
+    def _drain(self, writer, pipe: FramePipeline, acq) -> None:
+        """Store what the DAQ delivered before it was stopped and the loop did not take: the
+        blocks queued when an exit, stop or abort ended the loop, and the partial read the stop
+        cut short.  A run keeps every sample it acquired (these used to be dropped: up to a
+        block and a read's worth at every monitor exit)."""
+        try:
+            for block in acq.blocks():
+                writer.append_samples(block.first_index, block.values)
+                with self._pipe_lock:
+                    pipe.feed(block.values)
+        except DeviceError:  # the stream ended with an error after its last block: nothing more
+            pass
 
 
 class ExitRule:

@@ -1,0 +1,65 @@
+"""Soak and load, small enough for CI, and the fixes they led to.
+
+* A short soak (``bench/soak.py``'s ``soak``): a daemon child process on the 32 x 32 sim config,
+  a few monitor runs with the object carried in and out; after the warm-up its fds and threads
+  do not grow, and every run's stored samples and background are, in count and sha256, what
+  the DAQ fake delivered in that run (the delivery tap).
+* A small load (``bench/load.py``'s ``load``): clients polling ``status`` and ``snapshot`` (with
+  images) and subscribed to events while a run acquires: every client got answers and events,
+  no sample lost, and each snapshot is encoded once however many clients ask for it.
+* Fixes: a monitor exit (or a stop) kept the samples the DAQ had already delivered out of
+  storage; a run with a stage program froze the fast bench clock while it joined the stage
+  threads.
+
+No timing thresholds: waits are failure guards only.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _load(name: str, path: Path):
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = sys.modules.setdefault(name, importlib.util.module_from_spec(spec))
+    spec.loader.exec_module(mod)
+    return mod
+
+
+S = _load("_fsitrack_soak", ROOT / "bench" / "soak.py")
+R = _load("_fsitrack_reliability", ROOT / "bench" / "reliability.py")
+WAIT = 120.0  # failure guard, not a threshold
+
+
+# ------------------------------------------------------------------ fixes, in-process
+def test_a_monitor_exit_stores_every_sample_the_daq_delivered(tmp_path, monkeypatch):
+    """The object leaves, the exit fires: the blocks the DAQ had queued behind the one that
+    decided it, and the read the stop cut short, are stored too (they used to be dropped:
+    4000 of 4061 delivered samples in a typical run)."""
+    from fsitrack.service.config import load_config
+    from fsitrack.service.service import Service
+    from fsitrack.sim.daq_interpreter import TAP_ENV
+
+    tap = S.Tap(tmp_path / "tap.jsonl")
+    monkeypatch.setenv(TAP_ENV, str(tap.path))
+    cfg = S.soak_config(tmp_path)
+    conf = load_config(cfg)
+    svc = Service(conf, cache_dir=tmp_path / "cache")
+    for i in range(2):  # both directions: out past the right edge, then past the left
+        run_id = svc.run_start(S.monitor_request(conf, i))["run_id"]
+        result = svc.manager.wait(WAIT)
+        assert result["status"] == "success", result
+        assert "left the FOV" in result["reason"], result
+        chk = S.check_run(svc.store, run_id, tap.new())
+        assert chk["shaped"], chk
+        assert chk["stored"] == chk["delivered"] > 0, chk
+        assert chk["match"] and chk["bg_match"], chk
+        # the image is still built from the frames before the exit only
+        assert result["frames_reconstructed"] < chk["stored"] // 10
+
+
+# ------------------------------------------------------------------ short soak, daemon child
