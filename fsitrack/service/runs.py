@@ -472,10 +472,14 @@ class RunManager:
         finally:
             truth = None
             if logger is not None:
-                program.join(60.0)
+                # detached: the stage threads need bench time to pass to finish, and an attached
+                # thread blocked in a join froze the fast clock until its grace ran out
+                with rig.clock.released():
+                    program.join(60.0)
                 self._stage_fault(writer)
                 try:
-                    t_log, mm_log = logger.stop()
+                    with rig.clock.released():
+                        t_log, mm_log = logger.stop()
                 except DeviceError as e:  # the logger is not essential: no ground truth, flagged
                     self._stage_fault(writer, e, "position logger")
                     t_log, mm_log = logger.samples()

@@ -20,6 +20,8 @@ import importlib.util
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -60,6 +62,25 @@ def test_a_monitor_exit_stores_every_sample_the_daq_delivered(tmp_path, monkeypa
         assert chk["match"] and chk["bg_match"], chk
         # the image is still built from the frames before the exit only
         assert result["frames_reconstructed"] < chk["stored"] // 10
+
+
+def test_a_stage_program_is_joined_without_freezing_the_bench_clock(tmp_path):
+    """The run joined the stage program and stopped the position logger while it took part in
+    the fast clock: bench time stood still until the clock's grace (0.5 s of wall time) gave up
+    on the run thread, each run.  With the grace out of reach the stage never finished (the
+    join timed out, the pass was cut short); joined detached, the pass runs to its end."""
+    def no_grace(bench) -> None:
+        bench.clock.grace_s = 1e9
+
+    m, store = R.manager(tmp_path, 32, on_bench=no_grace)
+    row = next(r for r in R.ROWS if r.stage)  # a track run with a 16 -> 22 mm stage pass
+    req = R.request(row, R.bench_config(32), 200)
+    run_id = m.start(req)
+    result = m.wait(WAIT)
+    assert result["status"] == "success" and not result.get("degraded"), result
+    log = store.read_stage_log(run_id)
+    assert log.position_mm[-1] == pytest.approx(req.stage.end_mm, abs=1e-3)
+    assert log.t_s[-1] - log.t_s[0] >= (req.stage.end_mm - req.stage.start_mm) / req.stage.speed_mm_s
 
 
 # ------------------------------------------------------------------ short soak, daemon child
