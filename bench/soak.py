@@ -10,10 +10,13 @@ right to left on odd ones) at 100 mm/s; the entry threshold is 95 % of the full-
 (the object wholly in view), and the run exits once the tracked object has left the FOV.
 
 Between runs (idle) the daemon's RSS, open file descriptors and threads are read from
-``/proc/PID``.  After ``--warmup`` runs (plan cache, lazy imports, the handler pool) they must
-not grow: fds and threads not at all (every run opens and closes its own devices, files and
-threads), RSS by at most ``RSS_BOUND_MB`` in all and ``RSS_SLOPE_BOUND_MB_PER_H`` fitted per
-bench hour (see ``bounds()`` for why those numbers).
+``/proc/PID``.  After ``--warmup`` runs (plan cache, lazy imports and JIT, the allocator's
+arenas filling: RSS climbs for the first ~10 runs, then holds) they must not grow: fds and
+threads not at all (every run opens and closes its own devices, files and threads), RSS by at
+most ``RSS_BOUND_MB`` (median of the last quarter of the samples after the warm-up minus the
+median of the first quarter: RSS steps between a few levels as big arrays come and go, so
+two single samples would measure the step, not a trend) and ``RSS_SLOPE_BOUND_MB_PER_H``
+fitted per bench hour (see ``bounds()`` for why those numbers).
 
 No sample lost: the DAQ fake's delivery tap (``FSITRACK_SIM_DAQ_TAP``, see
 ``fsitrack.sim.daq_interpreter``) records, per DAQ task of the daemon, how many values it
@@ -179,13 +182,18 @@ def check_run(store: RunStore, run_id: str, records: list[dict]) -> dict:
             "armed_s": (records[-2]["end_time"] - records[-2]["start_time"]) if shaped else 0.0}
 
 
+def _held(row: dict) -> bool:
+    """The run is what it should be: a success whose stored data is what the DAQ delivered."""
+    return row["status"] == "success" and row["shaped"] and row["match"] and row["bg_match"]
+
+
 def slope_per_hour(hours: list[float], values: list[float]) -> float:
     if len(hours) < 3 or hours[-1] - hours[0] <= 0:
         return 0.0
     return float(np.polyfit(np.asarray(hours), np.asarray(values, dtype=float), 1)[0])
 
 
-def soak(tmp: Path, bench_seconds: float = 3600.0, *, full: bool = False, warmup: int = 5,
+def soak(tmp: Path, bench_seconds: float = 3600.0, *, full: bool = False, warmup: int = 10,
          max_runs: int | None = None, keep_runs: bool = False, progress=None) -> dict:
     """Run the soak in ``tmp``; returns ``{"rows": [...], "figures": {...}}``."""
     cfg = soak_config(tmp, full)
@@ -229,8 +237,9 @@ def soak(tmp: Path, bench_seconds: float = 3600.0, *, full: bool = False, warmup
                 row = {"run": i + 1, "run_id": run_id, "status": closed["status"], "reason": closed["reason"],
                        "wall_s": time.monotonic() - t0, "bench_total_s": bench_total, **chk, **p}
                 rows.append(row)
-                if not keep_runs and len(rows) >= 2:  # the newest stays: run ids count up from it
-                    shutil.rmtree(store.run_dir(rows[-2]["run_id"]), ignore_errors=True)
+                prev = rows[-2] if len(rows) >= 2 else None  # the newest stays: run ids count up from it
+                if not keep_runs and prev is not None and _held(prev):
+                    shutil.rmtree(store.run_dir(prev["run_id"]), ignore_errors=True)
                 now = time.monotonic()
                 if progress is not None and (now - last_print >= 5.0 or i == 0):
                     last_print = now
@@ -253,13 +262,16 @@ def figures(rows: list[dict], warmup: int, rate: float, wall_s: float, events: i
     after = rows[w:]
     hours = [r["bench_total_s"] / 3600 for r in after]
     bench_total = last["bench_total_s"]
+    q = max(1, len(after) // 4)
+    rss_early = float(np.median([r["rss_mb"] for r in after[:q]]))
+    rss_late = float(np.median([r["rss_mb"] for r in after[-q:]]))
     f = {
         "runs": len(rows), "warmup_runs": w + 1, "bench_s": bench_total, "wall_s": wall_s,
         "bench_per_wall": bench_total / wall_s if wall_s > 0 else 0.0,
         "wall_s_per_bench_hour": wall_s * 3600 / bench_total if bench_total > 0 else 0.0,
         "rss_start_mb": rows[0]["rss_mb"], "rss_base_mb": base["rss_mb"], "rss_end_mb": last["rss_mb"],
         "rss_max_mb": max(r["rss_mb"] for r in after),
-        "rss_growth_mb": last["rss_mb"] - base["rss_mb"],
+        "rss_early_mb": rss_early, "rss_late_mb": rss_late, "rss_growth_mb": rss_late - rss_early,
         "rss_slope_mb_per_h": slope_per_hour(hours, [r["rss_mb"] for r in after]),
         "fd_base": base["fds"], "fd_growth": max(r["fds"] for r in after) - base["fds"],
         "thread_base": base["threads"], "thread_growth": max(r["threads"] for r in after) - base["threads"],
@@ -297,10 +309,11 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--bench-seconds", type=float, default=3600.0, help="total bench time of the runs")
     ap.add_argument("--full", action="store_true", help="the shipped 128 x 128 config (default 32 x 32)")
-    ap.add_argument("--warmup", type=int, default=5, help="runs before the baseline is taken")
+    ap.add_argument("--warmup", type=int, default=10, help="runs before the baseline is taken")
     ap.add_argument("--max-runs", type=int, default=None)
     ap.add_argument("--keep-runs", action="store_true", help="keep every run directory (default: the last)")
     ap.add_argument("--dir", type=Path, default=None, help="work directory (default: a temporary one)")
+    ap.add_argument("--rows", type=Path, default=None, help="write every run's row to this JSON file")
     a = ap.parse_args(argv)
     tmp = Path(a.dir) if a.dir else Path(tempfile.mkdtemp(prefix="fsitrack-soak-"))
     tmp.mkdir(parents=True, exist_ok=True)
@@ -311,6 +324,8 @@ def main(argv: list[str] | None = None) -> int:
         if a.dir is None:
             shutil.rmtree(tmp, ignore_errors=True)
     rows, f = out["rows"], out["figures"]
+    if a.rows is not None:
+        a.rows.write_text(json.dumps({"rows": rows, "figures": f, "bounds": bounds()}, indent=1))
     print("\n".join(table(rows)))
     print()
     print(f"runs {f['runs']} ({f['runs_left_fov']} left the FOV, {f['runs_not_success']} not success), "
@@ -321,7 +336,9 @@ def main(argv: list[str] | None = None) -> int:
           f"the rest homing the fresh stage, background, pre-flight and the stage program's tail")
     print(f"RSS {f['rss_start_mb']:.1f} MB at run 1, {f['rss_base_mb']:.1f} MB after "
           f"{f['warmup_runs']} warm-up runs, {f['rss_end_mb']:.1f} MB at the end "
-          f"(max {f['rss_max_mb']:.1f}): growth {f['rss_growth_mb']:+.1f} MB, "
+          f"(max {f['rss_max_mb']:.1f}); "
+          f"median first/last quarter after the warm-up {f['rss_early_mb']:.1f} / {f['rss_late_mb']:.1f} MB: "
+          f"growth {f['rss_growth_mb']:+.1f} MB, "
           f"slope {f['rss_slope_mb_per_h']:+.2f} MB per bench hour "
           f"(bound {RSS_BOUND_MB:g} MB, {RSS_SLOPE_BOUND_MB_PER_H:g} MB/h)")
     print(f"fds {f['fd_base']} -> growth {f['fd_growth']} (bound 0); threads {f['thread_base']} -> growth "

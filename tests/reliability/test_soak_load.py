@@ -17,6 +17,7 @@ No timing thresholds: waits are failure guards only.
 from __future__ import annotations
 
 import importlib.util
+import json
 import sys
 from pathlib import Path
 
@@ -84,3 +85,18 @@ def test_a_stage_program_is_joined_without_freezing_the_bench_clock(tmp_path):
 
 
 # ------------------------------------------------------------------ short soak, daemon child
+
+
+def test_short_soak_holds_fds_threads_and_every_sample(tmp_path):
+    out = S.soak(tmp_path, bench_seconds=1e9, max_runs=6, warmup=2)
+    rows, f = out["rows"], out["figures"]
+    assert len(rows) == 6
+    for r in rows:
+        assert r["status"] == "success" and "left the FOV" in r["reason"], r
+        assert r["shaped"] and r["match"] and r["bg_match"], r
+        assert r["stored"] == r["delivered"] > 0 and r["lost"] == 0, r
+    assert f["fd_growth"] == 0, [r["fds"] for r in rows]
+    assert f["thread_growth"] == 0, [r["threads"] for r in rows]
+    assert f["samples_lost"] == 0 and f["runs_mismatched"] == 0
+    assert f["daemon_exit_code"] == 0
+    assert json.dumps(f)  # the figures the bench prints are JSON-able
