@@ -49,7 +49,7 @@ def cmd_daemon(a) -> int:
     cfg = _config(a.config)
     service = Service(cfg)
     dc = {"socket_path": str(cfg.socket.path), "socket_group": cfg.socket.group,
-          "socket_mode": cfg.socket.mode}
+          "socket_mode": cfg.socket.mode, "max_clients": cfg.socket.max_clients}
     return run_daemon(dc, service, log_level=cfg.logging.level.lower())
 
 

@@ -192,6 +192,8 @@ class SocketConfig(_Model):
     path: PathField = Path("/run/fsitrack/control.sock")
     mode: str = "0660"
     group: str | None = None
+    #: clients connected at once (also the listen backlog); one more gets -32010 and is closed
+    max_clients: Annotated[int, Field(ge=1, le=1024)] = 16
 
     @field_validator("mode")
     @classmethod

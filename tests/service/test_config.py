@@ -218,6 +218,22 @@ def test_socket_mode_must_be_a_string(tmp_path):
     assert_names(refusal(path), path, "socket.mode", 3, "string")
 
 
+def test_socket_max_clients_defaults_to_sixteen_and_is_bounded(tmp_path):
+    assert load_config(write(tmp_path, "[bench]\n")).socket.max_clients == 16
+    path = write(tmp_path, """
+        [bench]
+        [socket]
+        max_clients = 128
+    """)
+    assert load_config(path).socket.max_clients == 128
+    path = write(tmp_path, """
+        [bench]
+        [socket]
+        max_clients = 0
+    """)
+    assert_names(refusal(path), path, "socket.max_clients", 3, "greater")
+
+
 def test_bench_missing_with_a_sim_device_points_at_that_device(tmp_path):
     path = write(tmp_path, """
         state_dir = "s"
