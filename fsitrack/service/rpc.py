@@ -354,6 +354,35 @@ def encode(obj: Any) -> bytes:
     return json.dumps(obj, separators=(",", ":"), default=_json_default, allow_nan=False).encode() + b"\n"
 
 
+class Encoded:
+    """A result already encoded as JSON (``data``: bytes, one JSON value, no newline).
+
+    A handler that returns one has those very bytes spliced into the response, so a result
+    many clients ask for (the live snapshot with its images: 290 kB and ~14 ms to encode at
+    128 x 128) is encoded once and shared, not encoded again for every call.
+    """
+
+    __slots__ = ("data",)
+
+    def __init__(self, data: bytes) -> None:
+        self.data = bytes(data)
+
+    @classmethod
+    def of(cls, obj: Any) -> Encoded:
+        """``obj`` encoded as every response is (raises TypeError/ValueError like ``encode``)."""
+        return cls(encode(obj)[:-1])
+
+    def value(self) -> Any:
+        """The decoded JSON value (for in-process callers and tests)."""
+        return json.loads(self.data)
+
+
+def _response(id_: Any, result: Any) -> bytes:
+    if isinstance(result, Encoded):
+        return b'{"jsonrpc":"2.0","id":' + encode(id_)[:-1] + b',"result":' + result.data + b"}\n"
+    return encode({"jsonrpc": "2.0", "id": id_, "result": result})
+
+
 def _error(id_: Any, err: RpcError) -> dict[str, Any]:
     return {"jsonrpc": "2.0", "id": id_, "error": err.to_json()}
 
@@ -688,7 +717,7 @@ class RpcServer:
         if is_notification:
             return None
         try:
-            return encode({"jsonrpc": "2.0", "id": id_, "result": result})
+            return _response(id_, result)
         except (TypeError, ValueError) as exc:   # result not JSON-serializable
             conn.log.error("rpc.bad_result", method=method, error=str(exc))
             err = RpcError(INTERNAL_ERROR, "internal error: result not serializable", {"error": str(exc)})

@@ -31,7 +31,8 @@ import threading
 import time
 import traceback
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
+from dataclasses import fields as dataclass_fields
 from pathlib import Path
 from typing import Any
 
@@ -110,7 +111,12 @@ class RunRequest:
 
 @dataclass
 class Snapshot:
-    """Live state, computed once per period and shared by every client."""
+    """Live state, computed once per period and shared by every client.
+
+    Published by swapping the manager's reference, never changed afterwards (a state change
+    publishes a copy), so a reader may keep what it derived from one (its encoding) for as long
+    as it is the current one.
+    """
 
     state: str = State.IDLE.value
     run_id: str | None = None
@@ -125,9 +131,11 @@ class Snapshot:
     image: np.ndarray | None = None
     edges: np.ndarray | None = None
     t: float = 0.0
+    seq: int = 0  # snapshots the manager has computed since it started (0: none yet)
 
     def to_json(self, with_images: bool = False) -> dict:
-        d = {k: v for k, v in asdict(self).items() if k not in ("image", "edges")}
+        d = {f.name: getattr(self, f.name) for f in dataclass_fields(self)
+             if f.name not in ("image", "edges")}  # not asdict: it deep-copies the images
         if with_images and self.image is not None:
             d["image"] = np.round(self.image, 6).tolist()
             d["edges"] = np.round(self.edges, 6).tolist()
@@ -184,6 +192,9 @@ class RunManager:
         self._stop = threading.Event()
         self._abort = threading.Event()
         self._snapshot = Snapshot()
+        #: live snapshots computed (one reconstruction each), however many clients read them
+        self.snapshots_computed = 0
+        self._publish_lock = threading.Lock()  # the state and the snapshot that shows it, together
         self._pipe: FramePipeline | None = None
         self._pipe_lock = threading.Lock()
         self.last_result: dict | None = None
@@ -256,8 +267,9 @@ class RunManager:
     def _to(self, new: State, writer=None, **fields) -> None:
         """Move to ``new`` (checked against the table), log it and tell subscribers."""
         check_transition(self._state, new)
-        old, self._state = self._state, new
-        self._snapshot.state = new.value
+        with self._publish_lock:
+            old, self._state = self._state, new
+            self._snapshot = replace(self._snapshot, state=new.value)
         event = {"kind": "state", "from": old.value, "to": new.value, "run_id": self.run_id, **fields}
         if writer is not None:
             writer.event("state", f"{old.value} -> {new.value}", **fields)
@@ -300,7 +312,8 @@ class RunManager:
 
     def _run(self, req: RunRequest, params: PlanParams) -> None:
         self._degraded: list[str] = []
-        self._snapshot = Snapshot(state=self._state.value, mode=req.mode, frames_total=req.frames)
+        self._snapshot = Snapshot(state=self._state.value, mode=req.mode, frames_total=req.frames,
+                                  seq=self.snapshots_computed)
         self._pipe = None
         self._to(State.PREPARING)
         try:
@@ -313,7 +326,7 @@ class RunManager:
             self._created.set()
             return
         self.run_id = writer.run_id
-        self._snapshot.run_id = self.run_id
+        self._snapshot = replace(self._snapshot, run_id=self.run_id)
         writer.event("state", "idle -> preparing", plan_cache_hit=hit)
         self._created.set()
 
@@ -393,28 +406,36 @@ class RunManager:
         return out
 
     def _snapshots(self, stop: threading.Event) -> None:
-        last_frames, last_t = 0, time.monotonic()
+        last = [0, time.monotonic()]  # frames and time of the previous snapshot (for the rate)
         while not stop.wait(self.snapshot_period_s):
-            pipe = self._pipe
-            if pipe is None:
-                continue
-            with self._pipe_lock:
-                n = pipe.frames_done
-                img = pipe.image() if n else None
-                edges = pipe.edges() if n else None
-                pos = (pipe.x[n - 1], pipe.y[n - 1], pipe.dx[n - 1], pipe.dy[n - 1]) if n else None
-            now = time.monotonic()
-            rate = (n - last_frames) / max(now - last_t, 1e-9)
-            last_frames, last_t = n, now
+            self._publish_snapshot(last)
+        # and one more as the acquisition ends: what the run ended with (a run shorter than a
+        # period would otherwise leave the snapshot of before its first frame)
+        self._publish_snapshot(last)
+
+    def _publish_snapshot(self, last: list) -> None:
+        pipe = self._pipe
+        if pipe is None:
+            return
+        with self._pipe_lock:
+            n = pipe.frames_done
+            img = pipe.image() if n else None
+            edges = pipe.edges() if n else None
+            pos = (pipe.x[n - 1], pipe.y[n - 1], pipe.dx[n - 1], pipe.dy[n - 1]) if n else None
+        now = time.monotonic()
+        rate = (n - last[0]) / max(now - last[1], 1e-9)
+        last[:] = n, now
+        with self._publish_lock:  # the state read and the swap at once: a transition is never undone
+            self.snapshots_computed += 1
             s = Snapshot(state=self._state.value, run_id=self.run_id, mode=self._snapshot.mode,
                          frames_done=n, frames_total=self._snapshot.frames_total, rate_hz=rate,
-                         image=img, edges=edges, t=time.time())
+                         image=img, edges=edges, t=time.time(), seq=self.snapshots_computed)
             if pos is not None:
                 s.x_px, s.y_px, s.dx_px, s.dy_px = (float(v) for v in pos)
             self._snapshot = s  # one reference swap: readers never see a half-built snapshot
-            self.broadcast({"kind": "progress", "what": "frames", "done": n,
-                            "total": s.frames_total, "rate_hz": rate, "run_id": self.run_id,
-                            "x_px": s.x_px, "y_px": s.y_px})
+        self.broadcast({"kind": "progress", "what": "frames", "done": n,
+                        "total": s.frames_total, "rate_hz": rate, "run_id": self.run_id,
+                        "x_px": s.x_px, "y_px": s.y_px})
 
     # ------------------------------------------------------------------ the run
     def _acquire(self, rig, req: RunRequest, writer, plan) -> tuple[ExitStatus, str, dict]:

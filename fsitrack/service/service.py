@@ -20,6 +20,7 @@ from fsitrack import __version__
 
 from .config import ServiceConfig
 from .rigs import OpenRig, sim_rig_factory
+from .rpc import Encoded
 from .runs import RunManager, RunRefused, RunRequest, StageProgram, Threshold
 from .storage import RunIdError, RunNotFoundError, RunStore
 
@@ -133,6 +134,10 @@ class Service:
         )
         self._factory = factory
         self._probe_lock = threading.Lock()
+        # the current snapshot's encodings (images or not), made once and shared by every caller
+        self._snap_lock = threading.Lock()
+        self._snap_cache: tuple[Any, dict[bool, Encoded]] = (None, {})
+        self._snap_stats = {"snapshots": 0, "encodes": 0, "served": 0}
 
     # --- daemon hooks ---------------------------------------------------
     def set_broadcast(self, fn) -> None:
@@ -180,7 +185,16 @@ class Service:
             "last_result": self.manager.last_result,
             "state_dir": str(self.state_dir),
             "recovered_at_start": self.recovered,
+            "snapshot": self.snapshot_stats(),
         }
+
+    def snapshot_stats(self) -> dict:
+        """``computed``: snapshots the run manager computed (one reconstruction each);
+        ``snapshots``: distinct snapshots served; ``encodes``: encodings made (at most one per
+        snapshot and variant, images or not); ``served``: ``snapshot`` answers given."""
+        with self._snap_lock:
+            return {"computed": self.manager.snapshots_computed, "seq": self.manager.snapshot().seq,
+                    **self._snap_stats}
 
     def devices(self) -> dict:
         return self.probe()
@@ -254,8 +268,21 @@ class Service:
             raise RpcError(NOT_FOUND, str(e), {"run_id": run_id}) from e
         return _jsonable(dataclasses.asdict(info)) if dataclasses.is_dataclass(info) else _jsonable(info)
 
-    def snapshot(self, images: bool = False) -> dict:
-        return self.manager.snapshot().to_json(with_images=images)
+    def snapshot(self, images: bool = False) -> Encoded:
+        """The live snapshot (``Snapshot.to_json``), encoded once per snapshot and variant and
+        the same bytes answered to every caller until the next one is published: a hundred
+        viewers cost a hundred sends, not a hundred encodings (``Encoded.value()`` decodes)."""
+        snap = self.manager.snapshot()
+        with self._snap_lock:  # a caller arriving during the encoding waits for it, then shares it
+            if self._snap_cache[0] is not snap:
+                self._snap_cache = (snap, {})
+                self._snap_stats["snapshots"] += 1
+            enc = self._snap_cache[1].get(images)
+            if enc is None:
+                enc = self._snap_cache[1][images] = Encoded.of(snap.to_json(with_images=images))
+                self._snap_stats["encodes"] += 1
+            self._snap_stats["served"] += 1
+        return enc
 
     def shutdown(self) -> dict:
         self.manager.stop()

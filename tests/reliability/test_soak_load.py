@@ -100,3 +100,38 @@ def test_short_soak_holds_fds_threads_and_every_sample(tmp_path):
     assert f["samples_lost"] == 0 and f["runs_mismatched"] == 0
     assert f["daemon_exit_code"] == 0
     assert json.dumps(f)  # the figures the bench prints are JSON-able
+
+
+# ------------------------------------------------------------------ snapshots: shared, never stale
+def test_a_snapshot_is_encoded_once_for_every_caller_and_never_stale(tmp_path):
+    """Many callers of one snapshot share one encoding; a state change publishes a new snapshot,
+    so the shared encoding never shows an old state (with the old in-place update of ``state`` an
+    encoding kept from ``finishing`` would have said ``finishing`` for ever after the run)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from fsitrack.service.config import load_config
+    from fsitrack.service.service import Service
+
+    svc = Service(load_config(S.soak_config(tmp_path)), cache_dir=tmp_path / "cache")
+    with ThreadPoolExecutor(8) as ex:
+        outs = list(ex.map(lambda _: svc.snapshot(images=True), range(200)))
+    assert all(o is outs[0] for o in outs)
+    st = svc.snapshot_stats()
+    assert (st["snapshots"], st["encodes"], st["served"]) == (1, 1, 200)
+
+    seen: list[tuple[str, str]] = []
+
+    def on_event(e: dict) -> None:  # called by the run thread just after each transition
+        if e.get("kind") == "state":
+            seen.append((e["to"], svc.snapshot(images=True).value()["state"]))
+
+    svc.set_broadcast(on_event)
+    svc.run_start(S.monitor_request(svc.cfg, 0))
+    assert svc.manager.wait(WAIT)["status"] == "success"
+    assert [to for to, _ in seen][-2:] == ["finishing", "idle"]
+    assert all(to == got for to, got in seen), seen
+    snap = svc.snapshot(images=True).value()
+    assert snap["state"] == "idle" and snap["frames_done"] > 0 and snap["image"] is not None
+    st = svc.snapshot_stats()
+    assert st["encodes"] == st["snapshots"] < st["served"]
+    assert st["computed"] >= 1 and snap["seq"] == st["computed"] == st["seq"]

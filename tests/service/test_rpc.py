@@ -455,3 +455,34 @@ def test_close_removes_socket_and_never_listens_on_tcp(served):
     assert not families & {socket.AF_INET, socket.AF_INET6}
     st.run(st.server.close())
     assert not os.path.exists(path)
+
+
+# ----------------------------------------------------------------------------- pre-encoded results
+def test_an_encoded_result_is_spliced_into_every_answer_as_is(served):
+    """A handler returning ``rpc.Encoded`` has its bytes sent as the result, not encoded again:
+    the same bytes for every caller and id, in single calls and in batches."""
+    shared = rpc.Encoded.of({"image": [[0.5, 1.0]], "state": "acquiring"})
+    calls = []
+
+    def snapshot() -> rpc.Encoded:
+        calls.append(1)
+        return shared
+
+    st = served()
+    st.server.register("snapshot", snapshot)
+    a, b = Raw(st.server.socket_path), Raw(st.server.socket_path)
+    a.send({"jsonrpc": "2.0", "id": 7, "method": "snapshot"})
+    b.send({"jsonrpc": "2.0", "id": "x", "method": "snapshot"})
+    for c, id_ in ((a, 7), (b, "x")):
+        while b"\n" not in c.buf:
+            c.buf += c.sock.recv(65536)
+        line, c.buf = c.buf.split(b"\n", 1)
+        head = b'{"jsonrpc":"2.0","id":' + json.dumps(id_).encode() + b',"result":'
+        assert line == head + shared.data + b"}"
+        assert json.loads(line)["result"] == shared.value() == {"image": [[0.5, 1.0]], "state": "acquiring"}
+    a.send([{"jsonrpc": "2.0", "id": 1, "method": "snapshot"},
+            {"jsonrpc": "2.0", "id": 2, "method": "status"}])
+    assert [m.get("result") for m in a.read()] == [shared.value(), {"state": "idle"}]
+    assert len(calls) == 3
+    with pytest.raises(ValueError):
+        rpc.Encoded.of({"v": float("nan")})  # the same rules as every answer
