@@ -35,6 +35,7 @@ def _load(name: str, path: Path):
 
 S = _load("_fsitrack_soak", ROOT / "bench" / "soak.py")
 R = _load("_fsitrack_reliability", ROOT / "bench" / "reliability.py")
+LOAD = _load("_fsitrack_load", ROOT / "bench" / "load.py")
 WAIT = 120.0  # failure guard, not a threshold
 
 
@@ -135,3 +136,26 @@ def test_a_snapshot_is_encoded_once_for_every_caller_and_never_stale(tmp_path):
     st = svc.snapshot_stats()
     assert st["encodes"] == st["snapshots"] < st["served"]
     assert st["computed"] >= 1 and snap["seq"] == st["computed"] == st["seq"]
+
+
+# ------------------------------------------------------------------ small load, daemon child
+def test_small_load_every_client_answered_nothing_lost_one_encoding_per_snapshot(tmp_path):
+    """25 clients (more than the default 16: ``socket.max_clients`` is raised) polling status and
+    snapshot with images, subscribed, while a 20 kHz run acquires on the realtime bench."""
+    out = LOAD.load(tmp_path, clients=25, runs=1, procs=1, small=True)
+    f, clients = out["figures"], out["clients"]
+    assert f["clients_reporting"] == 25 and len(clients) == 25
+    assert f["runs_success"] == 1, out["runs"]
+    for k, r in clients.items():
+        assert r["status"] and r["snapshot"], k
+        assert r["events"].get("progress") and r["events"].get("run_closed") == 1, (k, r["events"])
+    assert f["clients_with_every_run_closed"] == 25
+    assert f["call_errors"] == 0 and f["bad_answers"] == 0
+    assert f["snapshot_calls_images"] > 0  # the run's images reached the clients
+    assert f["samples_lost"] == 0 and f["runs_mismatched"] == 0
+    assert f["samples_stored"] == f["samples_expected"] == f["samples_delivered"]
+    # one encoding per snapshot, however many clients asked for it
+    assert f["snapshots_computed"] >= 1
+    assert f["encodes"] == f["snapshots_served_distinct"] > 0
+    assert f["snapshot_answers"] > f["encodes"]
+    assert f["daemon_exit_code"] == 0
