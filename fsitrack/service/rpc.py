@@ -34,7 +34,10 @@ moment at which the socket is reachable with a wider mode or the wrong group.
 ``os.umask`` is process-wide; the daemon binds at start-up before starting worker
 threads.  A stale socket (nobody listening) is removed; a live one is an error.
 
-Every request is logged with the caller's uid/gid/pid from ``SO_PEERCRED``.
+Every request is logged (``rpc.call``) with the caller's uid/gid/pid from ``SO_PEERCRED``: at
+info level, except the polling methods (``quiet_methods``, default ``status`` and ``snapshot``)
+at debug level, since a live viewer calls them ten times a second (100 viewers wrote 1,850
+info lines a second, 20 MB of log a minute, in the load bench).
 
 Error codes: the JSON-RPC ones, plus the application range -32000..-32099:
 """
@@ -74,6 +77,7 @@ MAX_OUTPUT_BYTES = 8 * 1024 * 1024
 MAX_PENDING = 32
 MAX_BATCH = 32
 HANDLER_THREADS = 4
+QUIET_METHODS = frozenset({"status", "snapshot"})  # polled: their rpc.call line is at debug level
 
 # JSON-RPC 2.0
 PARSE_ERROR = -32700
@@ -524,8 +528,10 @@ class RpcServer:
                  socket_mode: int = 0o660, socket_group: str | int | None = None,
                  max_clients: int = MAX_CLIENTS, max_line_bytes: int = MAX_LINE_BYTES,
                  max_output_bytes: int = MAX_OUTPUT_BYTES, max_pending: int = MAX_PENDING,
-                 handler_threads: int = HANDLER_THREADS) -> None:
+                 handler_threads: int = HANDLER_THREADS,
+                 quiet_methods: Iterable[str] = QUIET_METHODS) -> None:
         self.socket_path = os.fspath(socket_path)
+        self.quiet_methods = frozenset(quiet_methods)
         self.socket_mode = socket_mode
         self.socket_group = socket_group
         self.max_clients = max_clients
@@ -705,7 +711,7 @@ class RpcServer:
             problem = '"params" must be an object or an array'
         if problem is not None:
             return encode(_error(id_, RpcError(INVALID_REQUEST, problem)))
-        conn.log.info("rpc.call", method=method, id=id_)
+        (conn.log.debug if method in self.quiet_methods else conn.log.info)("rpc.call", method=method, id=id_)
         try:
             result = await self._call(method, msg.get("params"), conn)
         except RpcError as err:

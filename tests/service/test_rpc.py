@@ -383,6 +383,17 @@ def test_peer_credentials_are_logged_for_every_call(served):
         assert (e["peer_uid"], e["peer_gid"], e["peer_pid"]) == (os.getuid(), os.getgid(), os.getpid())
 
 
+def test_polling_methods_are_logged_at_debug_control_calls_at_info(served):
+    st = served()
+    c = Raw(st.server.socket_path)
+    with capture_logs() as logs:
+        c.call("status")
+        c.call("add", {"a": 1})
+    calls = {e["method"]: e for e in logs if e["event"] == "rpc.call"}
+    assert calls["status"]["log_level"] == "debug" and calls["add"]["log_level"] == "info"
+    assert calls["status"]["peer_pid"] == calls["add"]["peer_pid"] == os.getpid()
+
+
 def test_socket_mode_and_group(served):
     gid = 4242 if os.geteuid() == 0 else os.getegid()
     st = served(socket_group=gid)
