@@ -313,6 +313,39 @@ class Bench:
             self._convert()
 
     @property
+    def cache_bytes(self) -> int:
+        """Bytes the bench and its DMD fakes hold for the uploaded slots."""
+        with self._lock:
+            n = self._counts.nbytes + self._bgdot.nbytes + self._valid.nbytes
+            n += sum(w.nbytes for w in self._window.values())
+        for fake in self.dmd_fakes:
+            slots = getattr(getattr(getattr(fake, "device", None), "memory", None), "_slots", {})
+            n += sum(rows.nbytes for _, rows in slots.values())
+        return n
+
+    def release(self) -> None:
+        """Drop what the bench and its DMD fakes hold per uploaded slot, once the rig is closed.
+
+        A bench, its fakes and their drivers refer to each other (cycles), so a finished run's
+        bench is freed by the cyclic garbage collector, whenever that runs: meanwhile the next
+        runs' benches pile up (at 128 x 128 one holds ~1.1 GB: counts, window rows and the DMD's
+        pattern memory; the soak's daemon sat at 2 GB).  The rest of the bench stays usable for
+        inspection; showing a slot again needs a new upload.
+        """
+        opt = self.optics
+        with self._lock:
+            self._window.clear()
+            self._pending.clear()
+            self._counts = np.zeros((0, opt.N, opt.M), dtype=self.config.counts_dtype)
+            self._valid = np.zeros(0, dtype=bool)
+            self._bgdot = np.zeros(0)
+            self._bg_ref = None
+        for fake in self.dmd_fakes:
+            memory = getattr(getattr(fake, "device", None), "memory", None)
+            if memory is not None:
+                memory.clear()
+
+    @property
     def schedules(self) -> list[DisplaySchedule]:
         """Every display run the DMD started, oldest first."""
         with self._lock:

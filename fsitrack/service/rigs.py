@@ -108,10 +108,13 @@ def sim_rig_factory(bench_config: dict, rate_hz: float = 20_000.0, serial: str =
         bench = Bench.from_config(bench_config)
         if on_bench is not None:
             on_bench(bench)
-        with SimRig(bench, serial=serial, **simrig_kwargs) as rig:
-            o = bench.optics
-            rig.stage.home()
-            yield OpenRig(rig.dmd, rig.daq, rig.stage, bench.clock, o.M, o.N, o.upsample, o.x0, o.y0,
-                          rate_hz, mapping=bench.mapping.fov_px, bench=bench, timing=timing)
+        try:
+            with SimRig(bench, serial=serial, **simrig_kwargs) as rig:
+                o = bench.optics
+                rig.stage.home()
+                yield OpenRig(rig.dmd, rig.daq, rig.stage, bench.clock, o.M, o.N, o.upsample, o.x0, o.y0,
+                              rate_hz, mapping=bench.mapping.fov_px, bench=bench, timing=timing)
+        finally:
+            bench.release()  # its slot caches now, not when the cyclic GC gets to the bench
 
     return open_rig

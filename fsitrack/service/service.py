@@ -67,6 +67,7 @@ def real_stage_sim_optics_factory(cfg: ServiceConfig):
         bench_cfg["clock"] = "realtime"  # a real stage moves in real time
         bench = Bench.from_config(bench_cfg)
         with contextlib.ExitStack() as st:
+            st.callback(bench.release)  # last: its slot caches now, not when the cyclic GC runs
             stage = st.enter_context(ZaberStage(cfg.to_stage_config(), clock=bench.clock.now))
             rig = st.enter_context(SimRig(bench, daq_config=cfg.to_daq_config(), real_stage=stage))
             o = bench.optics

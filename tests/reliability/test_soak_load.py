@@ -85,6 +85,32 @@ def test_a_stage_program_is_joined_without_freezing_the_bench_clock(tmp_path):
     assert log.t_s[-1] - log.t_s[0] >= (req.stage.end_mm - req.stage.start_mm) / req.stage.speed_mm_s
 
 
+def test_a_finished_run_releases_its_benchs_slot_caches_at_once(tmp_path):
+    """A run's bench and fakes are in reference cycles: without an explicit release their slot
+    caches (counts, window rows, the DMD's pattern memory: ~1.1 GB at 128 x 128) stayed until the
+    cyclic garbage collector ran, and the soak's daemon sat at 2 GB at 128 x 128."""
+    from fsitrack.service.runs import RunRequest
+
+    benches, in_use = [], []
+
+    def watch(bench) -> None:
+        benches.append(bench)
+        started = bench.dmd_started
+
+        def and_measure(schedule) -> None:
+            started(schedule)
+            in_use.append(bench.cache_bytes)
+
+        bench.dmd_started = and_measure
+
+    m, _ = R.manager(tmp_path, 32, on_bench=watch)
+    for _ in range(2):
+        m.start(RunRequest(mode="track", frames=200, steps=4))
+        assert m.wait(WAIT)["status"] == "success"
+    assert len(benches) == 2 and min(in_use) > 1_000_000  # while the run used it: MBs of slots
+    assert [b.cache_bytes for b in benches] == [0, 0]  # released as each run closed, no GC needed
+
+
 # ------------------------------------------------------------------ short soak, daemon child
 
 
