@@ -87,8 +87,8 @@ def bounds() -> dict:
     * RSS: 16 MB after the warm-up, and a fitted slope under 16 MB per bench hour.  The
       smallest thing a run could leak that matters is a run's pipeline or bench: at 32 x 32 a
       bench's count cache alone is 5,141 slots x 1,024 px = 5 MB, so one leaked per run is
-      ~1.5 GB an hour; a leaked event list or snapshot per run (~100 kB) is ~30 MB an hour,
-      over both bounds.  Allocator noise (arenas, numpy temporaries) stays within a few MB.
+      ~1.3 GB an hour (255 runs); a leaked event list or snapshot per run (~100 kB) is ~25 MB an
+      hour, over both bounds.  Allocator noise (arenas, numpy temporaries) stays within a few MB.
     """
     return {"fd_growth": 0, "thread_growth": 0, "rss_growth_mb": RSS_BOUND_MB,
             "rss_slope_mb_per_h": RSS_SLOPE_BOUND_MB_PER_H}
