@@ -48,13 +48,11 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
-sys.path.insert(0, str(HERE.parent / "tests"))
 from _common import emit  # noqa: E402
-from harness import DaemonProcess  # noqa: E402
-from soak import Tap, soak_config  # noqa: E402
+from soak import Tap, soak_config, tapped_daemon  # noqa: E402
 
 from fsitrack.service.storage import RunStore  # noqa: E402
-from fsitrack.sim.daq_interpreter import TAP_ENV, samples_digest  # noqa: E402
+from fsitrack.sim.daq_interpreter import samples_digest  # noqa: E402
 
 WAIT = 120.0  # failure guard for every answer, not a threshold
 _HEAD = re.compile(rb'^\{"jsonrpc":"2\.0","id":(\d+),')
@@ -228,15 +226,7 @@ def load(tmp: Path, clients: int = 100, runs: int = 3, procs: int = 2, period: f
     req = track_request(conf)
     L = req["frames"] * 10
     tap = Tap(tmp / "daq-tap.jsonl")
-    old = os.environ.get(TAP_ENV)
-    os.environ[TAP_ENV] = str(tap.path)
-    try:
-        d = DaemonProcess(cfg)
-    finally:
-        if old is None:
-            os.environ.pop(TAP_ENV, None)
-        else:
-            os.environ[TAP_ENV] = old
+    d = tapped_daemon(cfg, tap)
     say = progress or (lambda s: None)
     groups = [g for g in (list(range(clients))[i::procs] for i in range(procs)) if g]
     ps: list[subprocess.Popen] = []

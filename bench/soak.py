@@ -158,6 +158,20 @@ class Tap:
         return [json.loads(line) for line in data[:end].splitlines() if line.strip()]
 
 
+def tapped_daemon(cfg: Path, tap: Tap) -> DaemonProcess:
+    """A daemon child process on ``cfg`` whose DAQ fake writes its delivery tap to ``tap.path``
+    (the child inherits ``FSITRACK_SIM_DAQ_TAP``; this process's environment is left as it was)."""
+    old = os.environ.get(TAP_ENV)
+    os.environ[TAP_ENV] = str(tap.path)
+    try:
+        return DaemonProcess(cfg)
+    finally:
+        if old is None:
+            os.environ.pop(TAP_ENV, None)
+        else:
+            os.environ[TAP_ENV] = old
+
+
 def check_run(store: RunStore, run_id: str, records: list[dict]) -> dict:
     """Compare a closed monitor run's stored samples and background with what its DAQ tasks
     delivered.  A monitor run's tasks: pre-flight, background (per pattern), armed (internal
@@ -200,15 +214,7 @@ def soak(tmp: Path, bench_seconds: float = 3600.0, *, full: bool = False, warmup
     conf = load_config(cfg)
     rate = conf.optics.pattern_rate_hz
     tap = Tap(tmp / "daq-tap.jsonl")
-    old = os.environ.get(TAP_ENV)
-    os.environ[TAP_ENV] = str(tap.path)  # the child daemon inherits it; this process is left as it was
-    try:
-        d = DaemonProcess(cfg)
-    finally:
-        if old is None:
-            os.environ.pop(TAP_ENV, None)
-        else:
-            os.environ[TAP_ENV] = old
+    d = tapped_daemon(cfg, tap)
     pid = d.proc.pid
     store = RunStore(tmp / "state")
     rows: list[dict] = []
