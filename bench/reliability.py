@@ -65,6 +65,11 @@ class Row:
     def id(self) -> str:
         return f"{self.fault}@{self.phase}"
 
+    @property
+    def stage(self) -> bool:
+        """The run drives the stage through a pass (a stage program with a position logger)."""
+        return self.request == "stage"
+
 
 def _r(fault: str, phase: str, outcome: str, device: str = "", cause: str = "", **kw: Any) -> Row:
     return Row(fault, phase, outcome, device, cause, **kw)
@@ -349,6 +354,41 @@ def run_row_inprocess(row: Row, workdir: Path, M: int = 32) -> dict:
             "injected": last.get("injected", []) if last.get("run_id") == run_id else [],
             "samples": samples, "samples_lost": svc.store.get(run_id).stop["samples_accepted"] - samples.size,
             "events": svc.store.read_events(run_id), "next_samples": svc.store.read_samples(next_id)}
+
+
+# ------------------------------------------------------------------ a RunManager of its own
+def bench_config(M: int) -> dict:
+    """A bench for in-process runs without a service config (gradient background, letter F)."""
+    return {
+        "clock": "fast",
+        "optics": {"M": M, "N": M, "upsample": 2, "x0": 512 - M, "y0": 384 - M},
+        "stage": {"direction": [1.0, 0.0], "mm_per_px": 0.435, "offset_px": [-30.0, M / 2 - 6]},
+        "photodiode": {"alpha": 0.02, "dark": 0.02, "read_noise_v": 1e-3, "seed": 1},
+        "wiring": {"sync_line": "/Dev1/PFI0"},
+        "scene": {"object": "letter_f", "size": 10, "background": "gradient", "background_level": 0.1},
+    }
+
+
+def manager(state: Path, M: int, on_bench: Callable[[Any], None] | None = None, **factory_kwargs: Any):
+    """``(RunManager, RunStore)`` on :func:`bench_config` with a fast stage (tests of the run
+    manager that need a bench hook, e.g. tests/reliability/test_soak_load.py)."""
+    from fsitrack.service import rigs, runs
+    from fsitrack.sim.zaber_emulator import EmulatorSettings
+
+    factory = rigs.sim_rig_factory(
+        bench_config(M), stage_config={"max_speed_mm_s": 300.0, "max_accel_mm_s2": 5000.0, "timeout_s": 0.25},
+        emulator_settings=EmulatorSettings(max_speed_limit_mm_s=300.0, accel_mm_s2=5000.0),
+        on_bench=on_bench, dmd_timeout_s=0.2, **factory_kwargs)
+    store = RunStore(state / "state")
+    return runs.RunManager(factory, store, (M, M, 2), cache_dir=state / "cache"), store
+
+
+def request(row: Row, bench_cfg: dict, frames: int = FRAMES):
+    """The ``RunRequest`` of a row's kind of run on ``bench_cfg`` (see :func:`requests`)."""
+    from fsitrack.service.runs import RunRequest
+
+    M = bench_cfg["optics"]["M"]
+    return RunRequest(**{**requests(bench_cfg, M, frames)[row.request], "frames": frames})
 
 
 # ------------------------------------------------------------------ the table
