@@ -40,14 +40,18 @@ def rig_factory(cfg: ServiceConfig, **sim_hooks: Any):
     if kinds == {"sim"}:
         from fsitrack.sim.zaber_emulator import EmulatorSettings
 
-        st = cfg.devices.stage
+        st, dmd = cfg.devices.stage, cfg.devices.dmd
+        hooks = dict(sim_hooks)
+        if dmd.faults is not None:
+            hooks["on_bench"] = _config_dmd_faults(dmd.faults, hooks.get("on_bench"))
         return sim_rig_factory(
             cfg.to_bench_dict(), rate_hz=cfg.optics.pattern_rate_hz,
             daq_config=cfg.to_daq_config(),
             stage_config={"max_speed_mm_s": st.max_speed_mm_s, "max_accel_mm_s2": st.max_accel_mm_s2},
             emulator_settings=EmulatorSettings(max_speed_limit_mm_s=st.max_speed_mm_s,
                                                accel_mm_s2=st.max_accel_mm_s2),
-            timing=cfg.devices.daq.timing.model_dump(), **sim_hooks,
+            timing=cfg.devices.daq.timing.model_dump(),
+            dmd_timeout_s=dmd.timeout_s, dmd_retries=dmd.retries, **hooks,
         )
     if kinds == {"real"}:
         return real_rig_factory(cfg)
@@ -58,6 +62,29 @@ def rig_factory(cfg: ServiceConfig, **sim_hooks: Any):
         f"devices dmd={d.dmd.kind}, daq={d.daq.kind}, stage={d.stage.kind}: a simulated DAQ only sees "
         "the simulated DMD's sync and a real DAQ only a real DMD's, so the DMD and the DAQ must be both "
         "real or both sim; with both sim the stage may be real or sim")
+
+
+def _config_dmd_faults(faults, then=None):
+    """``on_bench`` arming ``[devices.dmd.faults]`` on the DMD fake of every rig the daemon
+    opens (probes included), counted over that rig's bulk transfers from 0."""
+
+    def on_bench(bench) -> None:
+        if then is not None:
+            then(bench)
+        attach = bench.attach_dmd
+
+        def attach_and_arm(fake) -> None:
+            attach(fake)
+            if faults.unplug_at_transfer is not None:
+                fake.unplug_at(faults.unplug_at_transfer)
+            if faults.stall_at_transfer is not None:
+                fake.stall_at(faults.stall_at_transfer)
+            if faults.timeout_at_transfer is not None:
+                fake.timeout_at(faults.timeout_at_transfer, faults.timeout_times)
+
+        bench.attach_dmd = attach_and_arm
+
+    return on_bench
 
 
 def real_stage_sim_optics_factory(cfg: ServiceConfig):
