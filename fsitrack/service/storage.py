@@ -17,13 +17,18 @@ The acquisition thread hands blocks to :meth:`RunWriter.append_samples`, which
 only validates, copies and enqueues them (a bounded queue: a full queue raises
 :class:`QueueFullError`, nothing is ever dropped silently).  A writer thread
 appends whole records and calls ``os.fsync`` at least every ``fsync_interval``
-seconds and on close.  A disk error surfaces as :class:`StorageError` (file and
-errno) on the caller's next append, flush or close; what was fsynced before it
-stays readable.
+seconds and on close.  A disk error (ENOSPC, EACCES, EROFS, EIO) does not drop
+anything: the writer holds what it could not write in memory (bounded), shows the
+fault as :attr:`RunWriter.error` (a :class:`StorageError` naming file and errno),
+retries, and writes the held data in order once the disk takes it; a run
+directory deleted under an open run is re-created from the writer's open files;
+a close whose ``stop.json`` cannot be written stays pending and is finished by
+the writer as soon as it can.
 """
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import dataclasses
 import errno as errno_mod
@@ -36,6 +41,7 @@ import os
 import platform
 import queue
 import re
+import shutil
 import socket
 import struct
 import threading
@@ -86,7 +92,8 @@ MANIFEST, PLAN, SAMPLES, BACKGROUND = "manifest.json", "plan.npz", "samples.f64"
 STAGE, EVENTS, RESULTS, STOP, LOCK = "stage.csv", "events.jsonl", "results", "stop.json", "writer.lock"
 _STOP_KEYS = frozenset({"status", "reason", "end_time", "samples_written", "samples_accepted",
                         "background_samples", "stage_rows", "events", "last_fsync_time",
-                        "requested_status", "storage_error", "samples_lost"})
+                        "requested_status", "storage_error", "samples_lost", "storage_faults",
+                        "storage_rebuilt", "stop_deferred"})
 _RESERVED_MANIFEST_KEYS = ("format", "run_id", "mode", "start_time", "start_unix", "versions",
                            "host", "plan", "files", "writer")
 
@@ -109,10 +116,14 @@ class StorageError(OSError):
         super().__init__(err, strerror, str(filename))
         self.doing = doing
 
+    @property
+    def code(self) -> str:
+        """The errno's name (``ENOSPC``, ``EACCES``, ``EROFS``, ``ENOENT``, ...), or ``?``."""
+        return errno_mod.errorcode.get(self.errno, str(self.errno)) if self.errno is not None else "?"
+
     def __str__(self) -> str:
-        code = errno_mod.errorcode.get(self.errno, str(self.errno)) if self.errno is not None else "?"
         what = f" while {self.doing}" if self.doing else ""
-        return f"storage error on {self.filename}{what}: [{code}] {self.strerror}"
+        return f"[{self.code}] {self.strerror}: {self.filename}{what}"
 
     @classmethod
     def wrap(cls, e: BaseException, filename: str | os.PathLike, doing: str) -> StorageError:
@@ -203,6 +214,15 @@ def raw_bytes_needed(n_samples: int, samples_per_record: int = 256) -> int:
     are at least as large as the blocks the caller appends)."""
     n = max(0, int(n_samples))
     return n * 8 + math.ceil(n / max(1, int(samples_per_record))) * RECORD_HEADER
+
+
+#: Room a run needs beyond its raw samples: events, stage log, results, the plan, slack.
+SPACE_MARGIN = 64 << 20
+
+
+def space_needed(n_samples: int) -> int:
+    """Free bytes a run of ``n_samples`` raw values (samples plus background) needs to start."""
+    return raw_bytes_needed(n_samples) + SPACE_MARGIN
 
 
 def free_bytes(state_dir: str | os.PathLike) -> int:
@@ -525,31 +545,118 @@ class Durable:
 
 
 class _Sink:
-    """One append-only file owned by the writer thread."""
+    """One append-only file owned by the writer thread, and what still waits to reach it.
+
+    Chunks (whole records, whole lines) are pushed in order and written by :meth:`drain`.
+    A write that fails leaves what it wrote in the file and the rest of the chunk held, so
+    the next attempt continues the same record where the file stops (O_APPEND): a disk that
+    fills in the middle of a record, once freed, gets the rest of it and no torn record.
+    """
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self.fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        # read + write: a deleted run directory is rebuilt by copying what this fd still holds
+        self.fd = os.open(path, os.O_RDWR | os.O_APPEND | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        self.size = os.fstat(self.fd).st_size  # bytes known to be in the file
         self.dirty = False
+        self.chunks: collections.deque[list] = collections.deque()  # [data, bytes done, count]
+        self.held = 0  # bytes pushed but not yet in the file
+        self.count = 0  # samples or lines of the chunks completely written
+        self._suspect = False  # a write failed: check the file size before the next one
 
-    def write(self, data: bytes) -> None:
-        _write_all(self.fd, data)
-        self.dirty = True
+    def push(self, data: bytes, count: int) -> None:
+        if data:
+            self.chunks.append([data, 0, count])
+            self.held += len(data)
+
+    def drain(self) -> None:
+        """Write every held chunk; an OSError leaves the rest held and is raised."""
+        if self._suspect and self.chunks:
+            # a failed write(2) writes nothing, but should a part have reached the file after all,
+            # continue behind it rather than write it twice
+            extra = os.fstat(self.fd).st_size - self.size
+            c = self.chunks[0]
+            if 0 < extra <= len(c[0]) - c[1]:
+                c[1] += extra
+                self.size += extra
+                self.held -= extra
+        self._suspect = False
+        while self.chunks:
+            c = self.chunks[0]
+            view = memoryview(c[0])[c[1]:]
+            while view:
+                try:
+                    n = _os_write(self.fd, view)
+                except OSError:
+                    self._suspect = True
+                    raise
+                view = view[n:]
+                c[1] += n
+                self.size += n
+                self.held -= n
+                self.dirty = True
+            self.count += c[2]
+            self.chunks.popleft()
 
     def sync(self) -> None:
         if self.dirty:
             _os_fsync(self.fd)
             self.dirty = False
-        if os.fstat(self.fd).st_nlink == 0:
-            raise StorageError(errno_mod.ENOENT, "file was deleted while the run was open", self.path,
-                               "checking the file after fsync")
+
+    def deleted(self) -> bool:
+        return os.fstat(self.fd).st_nlink == 0
+
+    def replace_from_open_fd(self) -> None:
+        """Re-create the file at its path with everything the (deleted) open file holds, and
+        write to the new file from now on."""
+        self.fd = _copy_back(self.fd, self.path, os.O_RDWR | os.O_APPEND)
+        self.size = os.fstat(self.fd).st_size
 
     def close(self) -> None:
         with contextlib.suppress(OSError):
             os.close(self.fd)
 
 
+def _copy_back(old_fd: int, path: Path, flags: int) -> int:
+    """Copy what ``old_fd`` holds to a new file at ``path`` (temp file, fsync, rename); close
+    ``old_fd`` and return the new file's fd (opened with ``flags``).  On an error the old fd
+    stays open and valid, and the temp file is removed."""
+    tmp = path.with_name(f".{path.name}.rebuild.tmp")
+    new = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o644)
+    try:
+        off = 0
+        while chunk := os.pread(old_fd, 1 << 20, off):
+            _write_all(new, chunk)
+            off += len(chunk)
+        _os_fsync(new)
+        os.rename(tmp, path)
+    except BaseException:
+        os.close(new)
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    os.close(new)
+    fd = os.open(path, flags | os.O_CLOEXEC)
+    os.close(old_fd)
+    return fd
+
+
 _CLOSE = object()
+_DISCARD = object()
+
+
+def _event_line(kind: str, message: str, fields: Mapping[str, Any]) -> bytes:
+    t = time.time()
+    doc = {"t": t, "time": _utc_iso(t), "kind": kind, "message": str(message), "fields": dict(fields)}
+    line = (json.dumps(doc, default=_json_default, sort_keys=True) + "\n").encode()
+    if b"\n" in line[:-1]:  # json.dumps escapes newlines; belt and braces
+        raise ValueError("event line would contain a raw newline")
+    return line
+
+
+def _fault_doc(err: StorageError) -> dict:
+    return {"file": err.filename, "errno": err.errno, "code": errno_mod.errorcode.get(err.errno or -1),
+            "doing": err.doing, "message": str(err)}
 
 
 class RunWriter:
@@ -557,36 +664,56 @@ class RunWriter:
 
     ``append_samples``, ``append_stage`` and ``event`` never block: they enqueue
     for the writer thread, or raise :class:`QueueFullError`.  Thread-safe.
+
+    A disk error never makes them refuse data: what cannot be written is held in memory
+    (at most ``max_held_bytes``, then :class:`QueueFullError`) and written, in order, once
+    the disk takes it again.  The writer retries by itself every ``retry_interval`` seconds
+    (after a short bounded retry that absorbs transients); :attr:`error` is the fault while it
+    lasts, :meth:`flush` raises it.  A run directory deleted while the run is open is
+    re-created from the writer's open files.  :meth:`close` writes ``stop.json`` once
+    everything else is on disk; while the disk refuses, the close is *pending* and finished
+    by the writer thread as soon as it can (:attr:`close_pending`, :meth:`wait_closed`).
     """
 
     def __init__(self, store: RunStore, run_id: str, path: Path, manifest: dict, *,
                  patterns_per_frame: int | None, lock_fd: int, fsync_interval: float,
                  queue_size: int, max_record_samples: int,
-                 on_fsync: Callable[[Durable], None] | None) -> None:
+                 on_fsync: Callable[[Durable], None] | None,
+                 retry_interval: float = 1.0, max_held_bytes: int = 256 << 20,
+                 plan_fd: int | None = None) -> None:
         self.store = store
         self.run_id = run_id
         self.path = path
         self.manifest = manifest
         self.fsync_interval = float(fsync_interval)
+        self.retry_interval = float(retry_interval)
+        self.max_held_bytes = int(max_held_bytes)
         self.max_record_samples = int(max_record_samples)
         self._ppf = patterns_per_frame
         self._lock_fd = lock_fd
+        self._plan_fd = plan_fd
         self._on_fsync = on_fsync
         self._q: queue.Queue = queue.Queue(maxsize=int(queue_size))
         self._lock = threading.Lock()
         self._next_index = 0
         self._background_written = False
         self._closed = False
+        self._close_req: tuple[str, str, dict, float] | None = None
+        self._close_tried = threading.Event()
+        self._done = threading.Event()
         self._stop_doc: dict | None = None
         self._error: StorageError | None = None
-        self._error_reported = False
+        self._faults: list[dict] = []
+        self._rebuilds: list[dict] = []
+        self._results_written = False
+        self._close_deferred = False
+        self._next_retry = 0.0
         self._durable = Durable(0, 0, 0, 0, 0.0)
         self._sinks = {name: _Sink(path / fn) for name, fn in
                        ((SAMPLES, SAMPLES), (BACKGROUND, BACKGROUND), (STAGE, STAGE), (EVENTS, EVENTS))}
-        self._written = {SAMPLES: 0, BACKGROUND: 0, STAGE: 0, EVENTS: 0}
         self._seq = {SAMPLES: 0, BACKGROUND: 0}
-        if os.fstat(self._sinks[STAGE].fd).st_size == 0:
-            self._sinks[STAGE].write(STAGE_HEADER)
+        if self._sinks[STAGE].size == 0:
+            self._sinks[STAGE].push(STAGE_HEADER, 0)
         self._thread = threading.Thread(target=self._run, name=f"fsitrack-store-{run_id}", daemon=True)
         self._thread.start()
 
@@ -600,14 +727,40 @@ class RunWriter:
     def durable(self) -> Durable:
         return self._durable
 
+    @property
+    def error(self) -> StorageError | None:
+        """The storage fault that is stopping the writer now (None once it has cleared)."""
+        return self._error
+
+    @property
+    def faults(self) -> list[dict]:
+        """Every storage fault of this run so far: file, errno, code, message, since, cleared."""
+        return [dict(f) for f in self._faults]
+
+    @property
+    def held_bytes(self) -> int:
+        """Bytes accepted but not yet written to the files (waiting for the disk)."""
+        return sum(s.held for s in self._sinks.values())
+
+    @property
+    def held_samples(self) -> int:
+        return self._next_index - self._sinks[SAMPLES].count
+
+    @property
+    def close_pending(self) -> bool:
+        """Closed by the caller, but ``stop.json`` is not written yet (the disk refuses)."""
+        return self._closed and not self._done.is_set()
+
     def _check(self) -> None:
         if self._closed:
             raise RunClosedError(f"run {self.run_id} is closed")
-        if self._error is not None:
-            self._error_reported = True
-            raise self._error
 
     def _put(self, item: tuple) -> None:
+        held = self.held_bytes
+        if held > self.max_held_bytes:
+            raise QueueFullError(
+                f"run {self.run_id}: {held} bytes are held in memory waiting for the disk "
+                f"({self._error or 'slow disk'}); this item was NOT stored")
         try:
             self._q.put_nowait(item)
         except queue.Full:
@@ -619,8 +772,8 @@ class RunWriter:
         """Accept ``values`` as samples ``first_index, first_index+1, ...``.
 
         Raises :class:`SampleIndexError` on a gap or overlap, :class:`QueueFullError`
-        when the writer is behind (the block is not accepted), :class:`StorageError`
-        after a disk error.
+        when the writer is behind or holds ``max_held_bytes`` (the block is not accepted).
+        A disk error does not refuse the block: see :attr:`error`.
         """
         block = np.array(values, dtype="<f8", copy=True)
         if block.ndim != 1:
@@ -665,31 +818,43 @@ class RunWriter:
         """Append one line to events.jsonl: ``{"t", "time", "kind", "message", "fields"}``."""
         if kind not in EVENT_KINDS:
             raise ValueError(f"event kind must be one of {EVENT_KINDS}, got {kind!r}")
-        t = time.time()
-        doc = {"t": t, "time": _utc_iso(t), "kind": kind, "message": str(message), "fields": fields}
-        line = (json.dumps(doc, default=_json_default, sort_keys=True) + "\n").encode()
-        if b"\n" in line[:-1]:  # json.dumps escapes newlines; belt and braces
-            raise ValueError("event line would contain a raw newline")
+        line = _event_line(kind, message, fields)
         with self._lock:
             self._check()
             self._put((EVENTS, line))
 
-    def flush(self, timeout: float | None = None) -> Durable:
-        """Write and fsync everything accepted so far; returns what is durable.  Blocks."""
-        with self._lock:
-            self._check()
+    def _ask(self, what: str, timeout: float | None) -> None:
         done = threading.Event()
         try:
-            self._q.put(("flush", done), timeout=timeout)
+            self._q.put((what, done), timeout=timeout)
         except queue.Full:
             raise TimeoutError(f"run {self.run_id}: writer queue still full after {timeout} s") from None
         if not done.wait(timeout):
-            raise TimeoutError(f"run {self.run_id}: flush did not finish in {timeout} s")
+            raise TimeoutError(f"run {self.run_id}: {what} did not finish in {timeout} s")
+
+    def flush(self, timeout: float | None = None) -> Durable:
+        """Write and fsync everything accepted so far; returns what is durable.  Blocks.
+
+        Raises :class:`StorageError` when the disk refuses (the data stays held)."""
         with self._lock:
-            if self._error is not None:
-                self._error_reported = True
-                raise self._error
+            self._check()
+        self._ask("flush", timeout)
+        err = self._error
+        if err is not None:
+            raise err
         return self._durable
+
+    def retry(self, timeout: float | None = None) -> bool:
+        """Try the held writes (and a pending close) now; True when nothing is left waiting."""
+        if self._done.is_set():
+            return True
+        with contextlib.suppress(TimeoutError):
+            self._ask("retry", timeout)
+        return self._done.is_set() or (not self._closed and self._error is None)
+
+    def wait_closed(self, timeout: float | None = None) -> bool:
+        """Wait until ``stop.json`` is written; True if it is."""
+        return self._done.wait(timeout)
 
     def save_plan(self, plan) -> None:
         """Store the plan when it is known only after the run was created (built or loaded
@@ -703,15 +868,21 @@ class RunWriter:
             doc = _save_plan(plan, self.path)
             manifest = {**self.manifest, "plan": doc}
             write_json(self.path / MANIFEST, manifest)
+            plan_fd = os.open(self.path / PLAN, os.O_RDONLY | os.O_CLOEXEC)
         except OSError as e:
             raise StorageError.wrap(e, self.path / PLAN, "saving the plan") from e
         self.manifest = manifest
         self._ppf = doc["patterns_per_frame"]
+        self._plan_fd = plan_fd
 
     def write_results(self, image: np.ndarray, edges: np.ndarray, traj: Mapping[str, np.ndarray],
                       t_s: np.ndarray, summary: Mapping,
                       truth: Mapping[str, np.ndarray] | None = None) -> dict[str, Path]:
-        """:func:`fsitrack.io.results.write_results` into ``results/``, then fsync every file."""
+        """:func:`fsitrack.io.results.write_results` into ``results/``, then fsync every file.
+
+        Flushes first, so a deleted run directory is re-created before results go into it;
+        raises :class:`StorageError` while the disk refuses."""
+        self.flush()
         outdir = self.path / RESULTS
         try:
             paths = results_io.write_results(outdir, image, edges, traj, t_s, summary, truth)
@@ -725,15 +896,19 @@ class RunWriter:
             _fsync_dir(self.path)
         except OSError as e:
             raise StorageError.wrap(e, outdir, "writing results") from e
+        self._results_written = True
         return paths
 
     def close(self, status: str = "success", reason: str = "", **fields: Any) -> dict | None:
-        """Flush, fsync, close the files and write ``stop.json`` last.  Idempotent.
+        """Flush, fsync, and write ``stop.json`` last.  Idempotent.
 
         ``status`` is one of ``success``, ``stopped``, ``aborted``, ``failed``
-        (``interrupted`` belongs to recovery).  After a storage error the run is
-        recorded as ``failed`` whatever was asked, and the error is raised here
-        unless an earlier call already raised it.  Returns the stop document.
+        (``interrupted`` belongs to recovery).  Returns the stop document.  When the disk
+        refuses the last writes or ``stop.json``, the close is pending (:attr:`close_pending`):
+        the document returned is the one that will be written, and the writer thread writes
+        the held data and then ``stop.json`` as soon as the disk takes them (it retries every
+        ``retry_interval`` s; :meth:`RunStore.retry_pending` asks at once).  Disk errors are
+        not raised here: see :attr:`error` and the ``storage_faults`` of the document.
         """
         if status not in WRITER_STATUSES:
             raise ValueError(f"close status must be one of {WRITER_STATUSES}, got {status!r}")
@@ -746,50 +921,24 @@ class RunWriter:
             raise ValueError(f"close fields are not JSON-serialisable: {e}") from e
         with self._lock:
             if self._closed:
+                self._close_tried.wait()
                 return self._stop_doc
             self._closed = True
-        t = time.time()
-        doc = {"t": t, "time": _utc_iso(t), "kind": "state", "message": f"closed: {status}",
-               "fields": {"reason": reason}}
-        self._q.put((EVENTS, (json.dumps(doc, sort_keys=True) + "\n").encode()))  # close may block
-        self._q.put(_CLOSE)
-        self._thread.join()
-        err = self._error
-        d = self._durable
-        stop = {
-            "status": status, "reason": reason,
-            "end_time": _utc_iso(time.time()),
-            "samples_written": d.samples,
-            "samples_accepted": self._next_index,
-            "frames": d.samples // self._ppf if self._ppf else None,
-            "background_samples": d.background, "stage_rows": d.stage_rows, "events": d.events,
-            "last_fsync_time": d.time_iso,
-        }
-        if err is not None:
-            stop.update(status="failed", requested_status=status,
-                        reason=f"storage error: {err}" + (f" (then: {reason})" if reason else ""),
-                        storage_error={"file": err.filename, "errno": err.errno,
-                                       "code": errno_mod.errorcode.get(err.errno or -1),
-                                       "message": str(err)},
-                        samples_lost=self._next_index - d.samples)
-        stop.update(fields)
-        try:
-            write_json(self.path / STOP, stop)
-            self._stop_doc = stop
-        except OSError as e:
-            # stop.json missing: recovery will mark the run interrupted at the next start-up
-            if err is None:
-                err = StorageError.wrap(e, self.path / STOP, "writing stop.json")
-                self._error = err
-        finally:
-            self.store._forget(self.run_id)
-            with contextlib.suppress(OSError):
-                fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
-                os.close(self._lock_fd)
-        if err is not None and not self._error_reported:
-            self._error_reported = True
-            raise err
+        self._close_req = (status, reason, fields, time.time())
+        self._q.put((EVENTS, _event_line("state", f"closed: {status}", {"reason": reason})))
+        self._q.put(_CLOSE)  # the writer thread always drains the queue: these puts do not hang
+        self._close_tried.wait()
         return self._stop_doc
+
+    def _discard(self) -> None:
+        """Stop the thread and close the files without a stop record (a run that never started)."""
+        self._closed = True
+        self._q.put(_DISCARD)
+        self._thread.join()
+        for fd in (self._lock_fd, self._plan_fd):
+            if fd is not None:
+                with contextlib.suppress(OSError):
+                    os.close(fd)
 
     def __enter__(self) -> RunWriter:
         return self
@@ -798,19 +947,21 @@ class RunWriter:
         if exc is None:
             self.close("success")
             return
-        try:
-            self.close("failed", f"{type(exc).__name__}: {exc}")
-        except StorageError as e:  # never mask the exception that is leaving the block
-            exc.add_note(f"and closing the run failed: {e}")
+        self.close("failed", f"{type(exc).__name__}: {exc}")
 
     # ------------------------------------------------------------------ writer thread
 
     def _run(self) -> None:
-        pending_since: float | None = None
+        unsynced_since: float | None = None
+        closing = False
         while True:
+            now = time.monotonic()
             timeout = None
-            if pending_since is not None:
-                timeout = max(0.0, pending_since + self.fsync_interval - time.monotonic())
+            if unsynced_since is not None:
+                timeout = max(0.0, unsynced_since + self.fsync_interval - now)
+            if self._error is not None:
+                until = max(0.0, self._next_retry - now)
+                timeout = until if timeout is None else min(timeout, until)
             try:
                 item = self._q.get(timeout=timeout)
             except queue.Empty:
@@ -821,91 +972,233 @@ class RunWriter:
                     items.append(self._q.get_nowait())
                 except queue.Empty:
                     break
-            closing = any(it is _CLOSE for it in items)
-            flushes = [it[1] for it in items if it is not _CLOSE and it[0] == "flush"]
-            data = [it for it in items if it is not _CLOSE and it[0] != "flush"]
-            if self._error is None and data:
-                try:
-                    self._write(data)
-                except BaseException as e:
-                    self._fail(e, data)
-                if pending_since is None:
-                    pending_since = time.monotonic()
-            now = time.monotonic()
-            due = pending_since is not None and now - pending_since >= self.fsync_interval
-            if self._error is None and (due or flushes or closing):
-                try:
-                    self._sync()
-                    pending_since = None
-                except BaseException as e:
-                    self._fail(e, [])
-            if self._error is not None:
-                pending_since = None
-            for ev in flushes:
-                ev.set()
-            if closing:
+            if any(it is _DISCARD for it in items):
                 for s in self._sinks.values():
                     s.close()
                 return
+            close_now = any(it is _CLOSE for it in items)
+            closing = closing or close_now
+            asks = [it for it in items if it is not _CLOSE and it[0] in ("flush", "retry")]
+            data = [it for it in items if it is not _CLOSE and it[0] not in ("flush", "retry")]
+            if data:
+                self._encode(data)
+                if unsynced_since is None:
+                    unsynced_since = time.monotonic()
+            now = time.monotonic()
+            if self._error is None or asks or close_now or now >= self._next_retry:
+                sync = (closing or bool(asks) or self._error is not None
+                        or (unsynced_since is not None and now - unsynced_since >= self.fsync_interval))
+                if self._attempt(sync, closing) and sync:
+                    unsynced_since = None
+            for _, ev in asks:
+                ev.set()
+            if closing:
+                self._close_tried.set()
+                if self._done.is_set():
+                    return
 
-    def _write(self, data: list[tuple]) -> None:
-        out: dict[str, list[bytes]] = {SAMPLES: [], BACKGROUND: [], STAGE: [], EVENTS: []}
+    def _encode(self, data: list[tuple]) -> None:
+        """Queue items into the sinks: samples merged into records, lines as they are."""
         runs: dict[str, list[np.ndarray]] = {SAMPLES: [], BACKGROUND: []}
         firsts: dict[str, int] = {}
+
+        def records() -> None:
+            for name, kind in ((SAMPLES, KIND_SAMPLES), (BACKGROUND, KIND_BACKGROUND)):
+                if not runs[name]:
+                    continue
+                arr = np.concatenate(runs[name]) if len(runs[name]) > 1 else runs[name][0]
+                first, step = firsts[name], self.max_record_samples
+                for lo in range(0, arr.size, step):
+                    part = arr[lo:lo + step]
+                    self._sinks[name].push(encode_record(kind, self._seq[name], first + lo, part), part.size)
+                    self._seq[name] += 1
+                runs[name] = []
+
         for it in data:
             name = it[0]
             if name in runs:
                 if not runs[name]:
                     firsts[name] = it[1]
                 runs[name].append(it[2])
-            else:
-                out[name].append(it[1])
-        for name, kind in ((SAMPLES, KIND_SAMPLES), (BACKGROUND, KIND_BACKGROUND)):
-            if not runs[name]:
-                continue
-            arr = np.concatenate(runs[name]) if len(runs[name]) > 1 else runs[name][0]
-            first = firsts[name]
-            step = self.max_record_samples
-            for lo in range(0, arr.size, step):
-                out[name].append(encode_record(kind, self._seq[name], first + lo, arr[lo:lo + step]))
-                self._seq[name] += 1
-        for name, chunks in out.items():
-            if not chunks:
-                continue
-            sink = self._sinks[name]
-            try:
-                sink.write(b"".join(chunks))
-            except OSError as e:
-                raise StorageError.wrap(e, sink.path, "appending") from e
-            if name in runs:
-                self._written[name] += sum(a.size for a in runs[name])
             else:  # stage rows and events are newline-terminated lines
-                self._written[name] += sum(c.count(b"\n") for c in chunks)
+                self._sinks[name].push(it[1], it[1].count(b"\n"))
+        records()
 
-    def _sync(self) -> None:
-        written = dict(self._written)
-        for sink in self._sinks.values():
+    def _attempt(self, sync: bool, closing: bool = False) -> bool:
+        """Write what is held (and fsync, check that the files are still linked, and when closing
+        write ``stop.json``); a few quick tries absorb a transient.  False, with :attr:`error`
+        set, while the disk still refuses."""
+        tries = 3
+        for i in range(tries):
             try:
-                sink.sync()
+                self._drain_all()
+                if sync or closing:
+                    self._sync_all()
+                    if self._rebuild_if_deleted():
+                        self._drain_all()  # the writer's own event about it
+                        self._sync_all()
+                    self._synced()
+                if closing:
+                    self._write_stop()
+                break
             except OSError as e:
-                raise StorageError.wrap(e, sink.path, "fsync") from e
-        self._durable = Durable(written[SAMPLES], written[BACKGROUND], written[STAGE], written[EVENTS],
-                                time.time())
+                err = StorageError.wrap(e, self.path, "writing")
+                if i + 1 < tries:
+                    time.sleep(0.02 * (i + 1))
+        else:
+            if closing:
+                self._close_deferred = True
+            self._set_fault(err)
+            if closing:
+                self._stop_doc = self._stop_document()
+            return False
+        if self._error is not None:
+            self._clear_fault(note=not closing)
+        elif i > 0:  # a transient the quick retry absorbed: logged, and kept with the run
+            now = _utc_iso(time.time())
+            f = {**_fault_doc(err), "since": now, "cleared": now, "absorbed_by_retry": i}
+            self._faults.append(f)
+            log.warning("run %s: %s; absorbed by retry %d", self.run_id, err, i)
+            if not closing:
+                self._note("warning", f"storage: {err}; absorbed by a retry", storage_fault=f)
+        if closing:
+            self._finish_close()
+        return True
+
+    def _drain_all(self) -> None:
+        for s in self._sinks.values():
+            try:
+                s.drain()
+            except OSError as e:
+                raise StorageError.wrap(e, s.path, "appending") from e
+
+    def _sync_all(self) -> None:
+        for s in self._sinks.values():
+            try:
+                s.sync()
+            except OSError as e:
+                raise StorageError.wrap(e, s.path, "fsync") from e
+
+    def _synced(self) -> None:
+        c = {name: s.count for name, s in self._sinks.items()}
+        self._durable = Durable(c[SAMPLES], c[BACKGROUND], c[STAGE], c[EVENTS], time.time())
         if self._on_fsync is not None:
             try:
                 self._on_fsync(self._durable)
             except Exception:  # a broken callback must not stop the storage
                 log.exception("run %s: on_fsync callback failed", self.run_id)
 
-    def _fail(self, e: BaseException, data: list[tuple]) -> None:
+    def _note(self, kind: str, message: str, **fields: Any) -> None:
+        """An event from the writer itself (written with the next attempt)."""
+        self._sinks[EVENTS].push(_event_line(kind, message, fields), 1)
+
+    def _set_fault(self, e: BaseException) -> None:
         err = StorageError.wrap(e, self.path, "writing")
-        log.error("run %s: %s", self.run_id, err)
-        # Make what did reach the files durable; complete records are readable, a torn one is not.
-        for sink in self._sinks.values():
-            with contextlib.suppress(OSError):
-                _os_fsync(sink.fd)
-        with self._lock:
-            self._error = err
+        self._next_retry = time.monotonic() + self.retry_interval
+        last = self._faults[-1] if self._faults else None
+        if self._error is None or last is None or last["errno"] != err.errno:
+            log.error("run %s: %s; %d bytes held in memory, retrying every %g s", self.run_id, err,
+                      self.held_bytes, self.retry_interval)
+            self._faults.append({**_fault_doc(err), "since": _utc_iso(time.time()), "cleared": None})
+        self._error = err
+
+    def _clear_fault(self, note: bool = True) -> None:
+        now = _utc_iso(time.time())
+        for f in self._faults:
+            f["cleared"] = f["cleared"] or now
+        f = self._faults[-1]
+        log.warning("run %s: storage fault cleared (%s); the held data is written", self.run_id, f["message"])
+        self._error = None
+        if note:
+            self._note("warning", f"storage: {f['message']}; cleared, the held data was written and "
+                       "nothing was lost", storage_fault=f)
+            with contextlib.suppress(OSError):  # else written with the next attempt
+                self._sinks[EVENTS].drain()
+
+    def _rebuild_if_deleted(self) -> bool:
+        """Re-create the run directory (and its parents) from the writer's open files when the
+        run's files lost their links (``rm -rf`` of the run or of the whole state directory)."""
+        gone = [s for s in self._sinks.values() if s.deleted()]
+        if not gone:
+            return False
+        os.makedirs(self.path, exist_ok=True)
+        for s in gone:
+            s.replace_from_open_fd()
+        lock_gone = os.fstat(self._lock_fd).st_nlink == 0
+        if lock_gone:
+            fd = os.open(self.path / LOCK, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            os.close(self._lock_fd)
+            self._lock_fd = fd
+        if not (self.path / MANIFEST).exists():
+            write_json(self.path / MANIFEST, self.manifest)
+        if self._plan_fd is not None and os.fstat(self._plan_fd).st_nlink == 0:
+            self._plan_fd = _copy_back(self._plan_fd, self.path / PLAN, os.O_RDONLY)
+        lost = [RESULTS + "/"] if self._results_written and not (self.path / RESULTS).exists() else []
+        p = self.path
+        while p != self.store.state_dir.parent and p != p.parent:  # the new entries, up to the state dir
+            _fsync_dir(p)
+            p = p.parent
+        what = {"files": sorted(s.path.name for s in gone), "lost": lost, "time": _utc_iso(time.time())}
+        self._rebuilds.append(what)
+        log.warning("run %s: the run directory %s was deleted while the run was open; re-created it from "
+                    "the writer's open files (%s)", self.run_id, self.path, ", ".join(what["files"]))
+        self._note("warning", f"storage: the run directory {self.path} was deleted while the run was open; "
+                   "re-created from the writer's open files, no sample lost"
+                   + (f" ({', '.join(lost)} could not be restored)" if lost else ""), rebuilt=what)
+        return True
+
+    def _stop_document(self) -> dict:
+        """``stop.json`` as it stands now (the document :meth:`close` returns while it is pending)."""
+        status, reason, fields, t_req = self._close_req
+        d = self._durable
+        stop = {
+            "status": status, "reason": reason,
+            "end_time": _utc_iso(t_req),
+            "samples_written": d.samples,
+            "samples_accepted": self._next_index,
+            "frames": d.samples // self._ppf if self._ppf else None,
+            "background_samples": d.background, "stage_rows": d.stage_rows, "events": d.events,
+            "last_fsync_time": d.time_iso,
+        }
+        if self._faults:  # as they will stand once this file is written: every fault cleared
+            now = _utc_iso(time.time())
+            faults = [{**f, "cleared": f["cleared"] or now} for f in self._faults]
+            stop.update(storage_error=faults[0], storage_faults=faults,
+                        samples_lost=self._next_index - d.samples)
+        if self._rebuilds:
+            stop["storage_rebuilt"] = self._rebuilds
+        if self._close_deferred:
+            stop["stop_deferred"] = {"requested": _utc_iso(t_req), "written": _utc_iso(time.time()),
+                                     "seconds": round(time.time() - t_req, 3)}
+        stop.update(fields)
+        return stop
+
+    def _write_stop(self) -> None:
+        """Write ``stop.json``: everything else is on disk.  Raises OSError (the close stays pending)."""
+        stop = self._stop_doc = self._stop_document()
+        if any(s.deleted() for s in self._sinks.values()):
+            raise StorageError(errno_mod.ENOENT, "the run directory was deleted", self.path,
+                               "writing stop.json")
+        try:
+            write_json(self.path / STOP, stop)
+        except OSError as e:
+            raise StorageError.wrap(e, self.path / STOP, "writing stop.json") from e
+
+    def _finish_close(self) -> None:
+        for s in self._sinks.values():
+            s.close()
+        self.store._forget(self.run_id)
+        with contextlib.suppress(OSError):
+            fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
+        for fd in (self._lock_fd, self._plan_fd):
+            if fd is not None:
+                with contextlib.suppress(OSError):
+                    os.close(fd)
+        if self._close_deferred:
+            log.warning("run %s: stop.json written %s s after the close was asked", self.run_id,
+                        self._stop_doc["stop_deferred"]["seconds"])
+        self._done.set()
 
 
 # --------------------------------------------------------------------------- store
@@ -920,10 +1213,81 @@ class RunStore:
         self.runs_dir.mkdir(parents=True, exist_ok=True)
         self._live: dict[str, RunWriter] = {}
         self._live_lock = threading.Lock()
+        self.last_refusal: dict | None = None  # the last check_writable that failed, until one passes
 
     def _forget(self, run_id: str) -> None:
         with self._live_lock:
             self._live.pop(run_id, None)
+
+    # ------------------------------------------------------------------ health
+
+    def _ensure_runs_dir(self) -> None:
+        """Re-create ``runs/`` (and the state directory) when they were deleted."""
+        if self.runs_dir.is_dir():
+            return
+        try:
+            self.runs_dir.mkdir(parents=True, exist_ok=True)
+            _fsync_dir(self.runs_dir.parent)
+        except OSError as e:
+            raise StorageError.wrap(e, self.runs_dir, "re-creating the runs directory") from e
+        log.warning("%s was missing (deleted?): re-created it", self.runs_dir)
+
+    def check_writable(self, need_bytes: int = 0) -> None:
+        """Raise :class:`StorageError` (directory and errno) unless a run can be stored now:
+        ``runs/`` exists (re-created if it was deleted), a file can be created and written in
+        it, and ``need_bytes`` are free.  The kernel decides (a probe file), not the modes."""
+        try:
+            self._ensure_runs_dir()
+            probe = self.runs_dir / f".probe-{os.getpid()}-{threading.get_ident()}"
+            try:
+                fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o600)
+                try:
+                    _write_all(fd, b"\0")
+                finally:
+                    os.close(fd)
+            except OSError as e:
+                raise StorageError.wrap(e, self.runs_dir, "creating a file in the runs directory") from e
+            finally:
+                with contextlib.suppress(OSError):
+                    os.unlink(probe)
+            free = free_bytes(self.runs_dir)
+            if free < need_bytes:
+                raise StorageError(errno_mod.ENOSPC, f"{free / 1e6:.1f} MB free, the run needs "
+                                   f"{need_bytes / 1e6:.1f} MB", self.runs_dir, "checking free space")
+        except StorageError as e:
+            self.last_refusal = {**_fault_doc(e), "time": _utc_iso(time.time())}
+            raise
+        self.last_refusal = None
+
+    def pending(self) -> list[RunWriter]:
+        """Writers with a storage fault or a close still waiting for the disk."""
+        with self._live_lock:
+            live = list(self._live.values())
+        return [w for w in live if w.error is not None or w.close_pending]
+
+    def retry_pending(self, timeout: float | None = 5.0) -> list[str]:
+        """Ask every pending writer to retry now; returns the ids still pending."""
+        out = []
+        for w in self.pending():
+            if not w.retry(timeout):
+                out.append(w.run_id)
+        return out
+
+    def health(self) -> dict:
+        """What ``status`` shows about storage (cheap: a statvfs and the live writers)."""
+        try:
+            free = free_bytes(self.state_dir) / 1e6
+        except OSError:
+            free = None
+        runs = [{"run_id": w.run_id, "error": str(w.error) if w.error is not None else None,
+                 "code": w.error.code if w.error is not None else None,
+                 "held_samples": w.held_samples, "held_bytes": w.held_bytes,
+                 "close_pending": w.close_pending} for w in self.pending()]
+        problem = next((f"run {r['run_id']}: {r['error']}" for r in runs if r["error"]), None)
+        if problem is None and self.last_refusal is not None:
+            problem = self.last_refusal["message"]
+        return {"state_dir": str(self.state_dir), "free_mb": free, "ok": problem is None and not runs,
+                "problem": problem, "pending": runs, "last_refusal": self.last_refusal}
 
     def run_dir(self, run_id: object) -> Path:
         """The directory of ``run_id``; raises :class:`RunIdError` for anything but a plain name
@@ -947,7 +1311,8 @@ class RunStore:
     def create_run(self, mode: str, manifest: Mapping[str, Any] | None = None, plan=None, *,
                    run_id: str | None = None, fsync_interval: float = 0.5, queue_size: int = 1024,
                    max_record_samples: int = DEFAULT_MAX_RECORD_SAMPLES,
-                   on_fsync: Callable[[Durable], None] | None = None) -> RunWriter:
+                   on_fsync: Callable[[Durable], None] | None = None, retry_interval: float = 1.0,
+                   max_held_bytes: int = 256 << 20) -> RunWriter:
         """Create ``runs/<run_id>/`` with manifest.json (and plan.npz) and return its writer.
 
         ``manifest`` is the caller's JSON-able part (``config``, ``devices``,
@@ -967,6 +1332,8 @@ class RunStore:
             json.dumps(caller, default=_json_default)
         except (TypeError, ValueError) as e:
             raise ValueError(f"manifest is not JSON-serialisable: {e}") from e
+        self.retry_pending(timeout=5.0)  # a deferred close finishes before the next run, if it can
+        self._ensure_runs_dir()
         t = time.time()
         for _ in range(1000):
             rid = run_id or self._new_id(mode, t)
@@ -977,14 +1344,18 @@ class RunStore:
             except FileExistsError:
                 if run_id is not None:
                     raise FileExistsError(f"run {run_id} already exists") from None
+            except OSError as e:
+                raise StorageError.wrap(e, path, "creating the run") from e
         else:  # pragma: no cover
             raise RuntimeError("could not allocate a run id")
-        lock_fd = None
+        lock_fd = plan_fd = writer = None
         try:
             _fsync_dir(self.runs_dir)
             lock_fd = os.open(path / LOCK, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
             fcntl.flock(lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             plan_doc = _save_plan(plan, path) if plan is not None else None
+            if plan_doc is not None:  # kept open: a deleted run directory gets it back from here
+                plan_fd = os.open(path / PLAN, os.O_RDONLY | os.O_CLOEXEC)
             ppf = plan_doc["patterns_per_frame"] if plan_doc else None
             doc = {
                 "format": FORMAT, "run_id": rid, "mode": mode,
@@ -1003,11 +1374,21 @@ class RunStore:
             write_json(path / MANIFEST, doc)
             writer = RunWriter(self, rid, path, doc, patterns_per_frame=ppf, lock_fd=lock_fd,
                                fsync_interval=fsync_interval, queue_size=queue_size,
-                               max_record_samples=max_record_samples, on_fsync=on_fsync)
+                               max_record_samples=max_record_samples, on_fsync=on_fsync,
+                               retry_interval=retry_interval, max_held_bytes=max_held_bytes,
+                               plan_fd=plan_fd)
             _fsync_dir(path)
         except BaseException as e:
-            if lock_fd is not None:
-                os.close(lock_fd)  # the half-made run is left open; recovery marks it interrupted
+            # nothing was acquired into it: the half-made run goes, rather than stay as a ghost run
+            if writer is not None:
+                writer._discard()
+            else:
+                for fd in (lock_fd, plan_fd):
+                    if fd is not None:
+                        os.close(fd)
+            shutil.rmtree(path, ignore_errors=True)
+            with contextlib.suppress(OSError):
+                _fsync_dir(self.runs_dir)
             if isinstance(e, OSError):
                 raise StorageError.wrap(e, path, "creating the run") from e
             raise
@@ -1020,7 +1401,11 @@ class RunStore:
 
     def _ids(self) -> list[str]:
         out = []
-        for name in sorted(os.listdir(self.runs_dir)):
+        try:
+            names = sorted(os.listdir(self.runs_dir))
+        except FileNotFoundError:  # deleted under the daemon: no runs (re-created by the next run)
+            return []
+        for name in names:
             try:
                 p = self.run_dir(name)
             except RunIdError:
