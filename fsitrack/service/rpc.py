@@ -87,6 +87,7 @@ NO_RUN = -32001               # run.stop / run.abort with no active run
 NOT_FOUND = -32002            # runs.get with an unknown id; data: {"run_id": ...}
 DEVICE_UNAVAILABLE = -32003   # a device the call needs is missing or failed; data: {"device": ...}
 BAD_RUN_PARAMS = -32004       # run parameters valid JSON-RPC-wise but rejected by the run manager
+STORAGE_UNAVAILABLE = -32005  # the state dir cannot take a run now; data: {"dir", "errno", "code"}
 TOO_MANY_CLIENTS = -32010     # sent (with id null) just before the connection is closed
 SHUTTING_DOWN = -32011        # the daemon is stopping and accepts no new work
 
@@ -95,6 +96,7 @@ ERROR_NAMES = {
     INVALID_PARAMS: "invalid params", INTERNAL_ERROR: "internal error",
     RUN_IN_PROGRESS: "run already in progress", NO_RUN: "no run in progress", NOT_FOUND: "not found",
     DEVICE_UNAVAILABLE: "device unavailable", BAD_RUN_PARAMS: "bad run parameters",
+    STORAGE_UNAVAILABLE: "storage unavailable",
     TOO_MANY_CLIENTS: "too many clients", SHUTTING_DOWN: "daemon is shutting down",
 }
 __doc__ += "\n".join(f"    {code:6d}  {name}" for code, name in ERROR_NAMES.items()) + "\n"

@@ -27,6 +27,8 @@ and stored with the run.
 
 from __future__ import annotations
 
+import errno
+import logging
 import threading
 import time
 import traceback
@@ -45,6 +47,13 @@ from fsitrack.pipeline import FramePipeline
 from fsitrack.plan import PlanParams
 
 from .states import ExitStatus, Mode, State, check_transition
+from .storage import QueueFullError, StorageError, free_bytes, raw_bytes_needed, space_needed
+
+log = logging.getLogger(__name__)
+
+#: How long the acquisition waits for room in a full writer queue before it gives up on a block
+#: (failure guard: the DAQ's own buffer overflows long before).
+APPEND_WAIT_S = 10.0
 
 
 class RunRefused(RuntimeError):
@@ -210,6 +219,7 @@ class RunManager:
                 params = self.plan_params(request)
             except ValueError as e:
                 raise RunRefused(str(e)) from e
+            self._storage_can_start(request, params)
             self._stop.clear()
             self._abort.clear()
             self._created.clear()
@@ -224,6 +234,19 @@ class RunManager:
         if self._start_error is not None:
             raise RunRefused(self._start_error)
         return self.run_id
+
+    def _storage_can_start(self, req: RunRequest, params: PlanParams) -> None:
+        """Refuse a run the state directory cannot take now (read-only, full, gone and not
+        re-creatable), naming the directory and the errno; a deferred close goes first."""
+        check = getattr(self.store, "check_writable", None)
+        if check is None:  # a store without the check
+            return
+        n = params.length * (2 if Mode(req.mode) == Mode.MONITOR else 1)
+        try:
+            self.store.retry_pending(timeout=5.0)
+            check(space_needed(n))
+        except StorageError as e:
+            raise RunRefused(f"storage: {e}") from e
 
     def plan_params(self, req: RunRequest) -> PlanParams:
         """The plan a request needs on this rig's geometry (validates the request)."""
@@ -300,6 +323,7 @@ class RunManager:
 
     def _run(self, req: RunRequest, params: PlanParams) -> None:
         self._degraded: list[str] = []
+        self._delivered = self._refused = 0  # samples the DAQ handed to this run / storage refused
         self._snapshot = Snapshot(state=self._state.value, mode=req.mode, frames_total=req.frames)
         self._pipe = None
         self._to(State.PREPARING)
@@ -339,6 +363,9 @@ class RunManager:
         except DeviceError as e:
             status, reason = ExitStatus.FAILED, f"{e.device}: {type(e).__name__}: {e}"
             self._fail(writer, reason)
+        except (StorageError, QueueFullError) as e:  # samples cannot be stored: never acquire into nothing
+            status, reason = ExitStatus.FAILED, f"storage: {e}"
+            self._fail(writer, reason)
         except Exception as e:  # every run closes with a status
             status, reason = ExitStatus.FAILED, f"{type(e).__name__}: {e}"
             self._fail(writer, reason, traceback.format_exc())
@@ -353,20 +380,48 @@ class RunManager:
             self._to(State.ERROR, writer, reason=reason)
 
     def _finish(self, writer, status: ExitStatus, reason: str, extra: dict) -> None:
-        if self._state not in (State.FINISHING, State.ERROR):
-            self._to(State.FINISHING, writer)
+        """Results, the stop record, back to idle.  Whatever fails here (a disk that refuses the
+        results or stop.json included), the run is closed and the manager ends idle."""
         try:
-            use = extra.get("_use_frames")
-            if self._pipe is not None and self._pipe.frames_done and (use is None or use > 0):
-                extra.update(self._write_results(writer, extra))
+            if self._state not in (State.FINISHING, State.ERROR):
+                self._to(State.FINISHING, writer)
+            self._finish_results(writer, status, extra)
+        except Exception:  # (the writer refusing an event, say): the close below still happens
+            log.exception("run %s: finishing", writer.run_id)
+        extra["samples_delivered"] = self._delivered
+        if self._refused:
+            extra["samples_refused"] = self._refused
+        fields = {k: v for k, v in extra.items() if not k.startswith("_")}
+        try:
+            writer.close(status.value, reason, **fields)
+            if writer.close_pending:  # the writer finishes it once the disk takes it
+                fields["stop_pending"] = f"stop.json not written yet: storage: {writer.error}"
         except Exception as e:
-            writer.event("error", f"results not written: {type(e).__name__}: {e}")
+            log.exception("run %s: closing failed", writer.run_id)
+            fields["close_error"] = f"{type(e).__name__}: {e}"
+        finally:
+            self.last_result = {"run_id": writer.run_id, "status": status.value, "reason": reason, **fields}
+            if self._state not in (State.FINISHING, State.ERROR):
+                self._state = State.ERROR  # a transition that itself failed: force the way back
+            self._to(State.IDLE, None, status=status.value)
+            self.broadcast({"kind": "run_closed", **self.last_result})
+
+    def _finish_results(self, writer, status: ExitStatus, extra: dict) -> None:
+        use = extra.get("_use_frames")
+        if self._pipe is None or not self._pipe.frames_done or (use is not None and use <= 0):
+            return
+        try:
+            extra.update(self._write_results(writer, extra))
+        except OSError as e:  # a StorageError too: the raw data is the run, results are rebuilt from it
+            err = StorageError.wrap(e, writer.path, "writing results")
+            note = f"results not written: storage: {err}; rebuild them with `fsitrack reconstruct`"
+            extra["results_error"] = str(err)
+            if status == ExitStatus.SUCCESS:
+                extra["degraded"] = "; ".join(filter(None, [extra.get("degraded"), note]))
+            writer.event("warning", note, degraded=True)
+        except Exception as e:
             extra["results_error"] = str(e)
-        writer.close(status.value, reason, **{k: v for k, v in extra.items() if not k.startswith("_")})
-        self.last_result = {"run_id": writer.run_id, "status": status.value, "reason": reason,
-                            **{k: v for k, v in extra.items() if not k.startswith("_")}}
-        self._to(State.IDLE, None, status=status.value)
-        self.broadcast({"kind": "run_closed", **self.last_result})
+            writer.event("error", f"results not written: {type(e).__name__}: {e}")
 
     def _write_results(self, writer, extra: dict) -> dict:
         from fsitrack import metrics
@@ -461,6 +516,7 @@ class RunManager:
                 writer.event("info", "stored background reused", from_run=source)
         rig.dmd.set_playlist(plan.sequence)
 
+        self._storage_can_acquire(writer, L)
         self._to(State.ACQUIRING, writer)
         with self._pipe_lock:
             self._pipe = FramePipeline(plan.layout, background=background)
@@ -493,6 +549,33 @@ class RunManager:
             extra["trigger"] = trigger
         return status, reason, extra
 
+    def _storage_can_acquire(self, writer, L: int) -> None:
+        """The last gate before the DAQ streams: never acquire into a store that cannot take it
+        (a fault the writer holds, or a disk that filled since the pre-flight)."""
+        if writer.error is not None:
+            raise writer.error
+        need = raw_bytes_needed(L) + (1 << 20)
+        free = free_bytes(writer.path)
+        if free < need:
+            raise StorageError(errno.ENOSPC, f"{free / 1e6:.1f} MB free, the acquisition needs "
+                               f"{need / 1e6:.1f} MB", writer.path, "checking free space before acquiring")
+
+    def _store_block(self, writer, block) -> None:
+        """Hand one DAQ block to storage; a full writer queue is waited out (bounded), and a
+        storage fault stops the acquisition (what was handed over is held and kept)."""
+        deadline = time.monotonic() + APPEND_WAIT_S
+        while True:
+            try:
+                writer.append_samples(block.first_index, block.values)
+                break
+            except QueueFullError:
+                if writer.error is not None or time.monotonic() > deadline:
+                    self._refused += int(block.values.size)
+                    raise
+                time.sleep(0.002)
+        if writer.error is not None:
+            raise writer.error
+
     def _stored_background(self, plan) -> tuple[np.ndarray | None, str | None]:
         """The newest background recorded with this very plan (same content digest)."""
         for info in sorted(self.store.list_runs(), key=lambda r: r.start_time or "", reverse=True):
@@ -515,8 +598,6 @@ class RunManager:
         the ADC does not clip on that brightest pattern; the disk has room for
         the run's raw data.
         """
-        from .storage import free_bytes, raw_bytes_needed
-
         identity = rig.dmd.identify()
         n = 16
         rig.dmd.set_playlist([const_slot])
@@ -532,11 +613,11 @@ class RunManager:
         if range_v is not None and peak >= 0.98 * range_v:
             raise PreflightError(f"pre-flight: the ADC clips on the all-on pattern ({peak:.3f} V of a "
                                  f"+-{range_v:g} V range): raise devices.daq.range_v or lower the light")
-        need = raw_bytes_needed(L * (2 if mode == Mode.MONITOR else 1)) + (64 << 20)
+        need = space_needed(L * (2 if mode == Mode.MONITOR else 1))
         free = free_bytes(self.store.state_dir)
         if free < need:
-            raise PreflightError(f"pre-flight: {free / 1e6:.0f} MB free in the state directory, the run "
-                                 f"needs {need / 1e6:.0f} MB")
+            raise StorageError(errno.ENOSPC, f"pre-flight: {free / 1e6:.1f} MB free, the run needs "
+                               f"{need / 1e6:.1f} MB", self.store.state_dir, "checking free space")
         return {"dmd": str(getattr(identity, "model", identity)), "all_on_v": peak,
                 "range_v": range_v, "free_mb": free / 1e6}
 
@@ -664,7 +745,8 @@ class RunManager:
         try:
             with rig.clock.released():
                 for block in acq.blocks():
-                    writer.append_samples(block.first_index, block.values)
+                    self._delivered += int(block.values.size)
+                    self._store_block(writer, block)
                     f_before = pipe.frames_done
                     with self._pipe_lock:
                         pipe.feed(block.values)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import logging
 import threading
 from pathlib import Path
 from typing import Any
@@ -21,7 +22,9 @@ from fsitrack import __version__
 from .config import ServiceConfig
 from .rigs import OpenRig, sim_rig_factory
 from .runs import RunManager, RunRefused, RunRequest, StageProgram, Threshold
-from .storage import RunIdError, RunNotFoundError, RunStore
+from .storage import RunIdError, RunNotFoundError, RunStore, StorageError
+
+log = logging.getLogger(__name__)
 
 
 def rig_factory(cfg: ServiceConfig):
@@ -180,6 +183,7 @@ class Service:
             "last_result": self.manager.last_result,
             "state_dir": str(self.state_dir),
             "recovered_at_start": self.recovered,
+            "storage": self.store.health(),
         }
 
     def devices(self) -> dict:
@@ -213,7 +217,7 @@ class Service:
             raise RunRefused(f"bad run parameters: {e}") from e
 
     def run_start(self, params: dict) -> dict:
-        from .rpc import BAD_RUN_PARAMS, DEVICE_UNAVAILABLE, RUN_IN_PROGRESS, RpcError
+        from .rpc import BAD_RUN_PARAMS, DEVICE_UNAVAILABLE, RUN_IN_PROGRESS, STORAGE_UNAVAILABLE, RpcError
 
         if self._factory is None:
             raise RpcError(DEVICE_UNAVAILABLE, self._rig_error, {"device": "rig"})
@@ -221,6 +225,10 @@ class Service:
             req = self.request_from(dict(params or {}))
             run_id = self.manager.start(req)
         except RunRefused as e:
+            cause = e.__cause__
+            if isinstance(cause, StorageError):
+                raise RpcError(STORAGE_UNAVAILABLE, str(e), {"dir": cause.filename, "errno": cause.errno,
+                                                             "code": cause.code}) from e
             code = RUN_IN_PROGRESS if "in progress" in str(e) else BAD_RUN_PARAMS
             raise RpcError(code, str(e), {"run_id": self.manager.run_id}) from e
         return {"run_id": run_id, "mode": req.mode, "frames": req.frames}
@@ -260,7 +268,12 @@ class Service:
     def shutdown(self) -> dict:
         self.manager.stop()
         self.manager.wait(30.0)
-        return {"ok": True}
+        left = self.store.retry_pending(timeout=5.0)  # a deferred close: one last try
+        for w in self.store.pending():
+            log.error("run %s: stopping with %d samples (%d bytes) held in memory and stop.json not "
+                      "written (%s): they are lost; the run will be closed as interrupted at the next "
+                      "start", w.run_id, w.held_samples, w.held_bytes, w.error)
+        return {"ok": True, "storage_pending": left}
 
 
 def _refuse_rig(reason: str | None):
