@@ -59,15 +59,22 @@ def daemon_env(cfg: Path) -> dict:
 
 
 class DaemonProcess:
-    """``fsitrack daemon --config cfg`` as a child process; its state is under ``cfg.parent / "state"``."""
+    """``fsitrack daemon --config cfg`` as a child process; its state is under ``cfg.parent / "state"``.
 
-    def __init__(self, cfg: Path, wait: float = WAIT) -> None:
+    ``socket``: where the config puts the control socket, when not ``state/control.sock``;
+    ``user``: ``(uid, gid)`` to run the daemon as (no supplementary groups), e.g. to make file
+    modes count when the tests run as root; ``env``: extra environment variables."""
+
+    def __init__(self, cfg: Path, wait: float = WAIT, *, socket: Path | None = None,
+                 user: tuple[int, int] | None = None, env: dict[str, str] | None = None) -> None:
         self.cfg = cfg
         self.wait = wait
         self.log = open(cfg.parent / "daemon.log", "ab")
-        self.proc = subprocess.Popen([*FSITRACK, "daemon", "--config", str(cfg)], stdout=self.log,
-                                     stderr=subprocess.STDOUT, env=daemon_env(cfg))
-        self.socket = cfg.parent / "state" / "control.sock"
+        # setpriv, not Popen(user=...): the latter's exec of this venv's interpreter is refused here
+        as_user = ["setpriv", f"--reuid={user[0]}", f"--regid={user[1]}", "--clear-groups"] if user else []
+        self.proc = subprocess.Popen([*as_user, *FSITRACK, "daemon", "--config", str(cfg)], stdout=self.log,
+                                     stderr=subprocess.STDOUT, env={**daemon_env(cfg), **(env or {})})
+        self.socket = socket or cfg.parent / "state" / "control.sock"
         deadline = time.monotonic() + wait
         while time.monotonic() < deadline:
             try:

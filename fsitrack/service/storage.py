@@ -1182,8 +1182,8 @@ class RunWriter:
                                "writing stop.json")
         try:
             write_json(self.path / STOP, stop)
-        except OSError as e:
-            raise StorageError.wrap(e, self.path / STOP, "writing stop.json") from e
+        except OSError as e:  # named stop.json, not its temp file
+            raise StorageError(e.errno, e.strerror or str(e), self.path / STOP, "writing stop.json") from e
 
     def _finish_close(self) -> None:
         for s in self._sinks.values():
@@ -1214,6 +1214,7 @@ class RunStore:
         self._live: dict[str, RunWriter] = {}
         self._live_lock = threading.Lock()
         self.last_refusal: dict | None = None  # the last check_writable that failed, until one passes
+        self._notes: list[str] = []  # what the store repaired, told in the next run's events
 
     def _forget(self, run_id: str) -> None:
         with self._live_lock:
@@ -1231,6 +1232,8 @@ class RunStore:
         except OSError as e:
             raise StorageError.wrap(e, self.runs_dir, "re-creating the runs directory") from e
         log.warning("%s was missing (deleted?): re-created it", self.runs_dir)
+        self._notes.append(f"storage: {self.runs_dir} was missing (deleted?) and was re-created "
+                           f"at {_utc_iso(time.time())}")
 
     def check_writable(self, need_bytes: int = 0) -> None:
         """Raise :class:`StorageError` (directory and errno) unless a run can be stored now:
@@ -1245,8 +1248,9 @@ class RunStore:
                     _write_all(fd, b"\0")
                 finally:
                     os.close(fd)
-            except OSError as e:
-                raise StorageError.wrap(e, self.runs_dir, "creating a file in the runs directory") from e
+            except OSError as e:  # named by the directory, not by the probe file
+                raise StorageError(e.errno, e.strerror or str(e), self.runs_dir,
+                                   "creating a file in it") from e
             finally:
                 with contextlib.suppress(OSError):
                     os.unlink(probe)
@@ -1395,6 +1399,8 @@ class RunStore:
         with self._live_lock:
             self._live[rid] = writer
         writer.event("state", "run created", mode=mode)
+        while self._notes:
+            writer.event("warning", self._notes.pop(0))
         return writer
 
     # ------------------------------------------------------------------ reading
