@@ -52,8 +52,8 @@ def test_storage_fault_row(row):
 def test_a_close_that_raises_does_not_wedge_the_manager(tmp_path, monkeypatch):
     """Before: RunWriter.close raising in _finish left the state 'finishing', and every later
     run.start waited out prepare_timeout_s and was refused (TransitionError finishing -> preparing)."""
-    rel = importlib.util.spec_from_file_location("_fsitrack_reliability_m", _PATH.with_name("reliability.py"))
-    rm = importlib.util.module_from_spec(rel)
+    rel = importlib.util.spec_from_file_location("_fsitrack_reliability", _PATH.with_name("reliability.py"))
+    rm = sys.modules.setdefault(rel.name, importlib.util.module_from_spec(rel))
     rel.loader.exec_module(rm)
     from fsitrack.service import runs, storage
     from fsitrack.service.states import State
@@ -62,7 +62,8 @@ def test_a_close_that_raises_does_not_wedge_the_manager(tmp_path, monkeypatch):
     real = storage.RunWriter.close
 
     def close_raises(self, *a, **kw):
-        raise storage.StorageError(errno.EACCES, "Permission denied", self.path / "stop.json", "writing stop.json")
+        raise storage.StorageError(errno.EACCES, "Permission denied", self.path / "stop.json",
+                                   "writing stop.json")
 
     monkeypatch.setattr(storage.RunWriter, "close", close_raises)
     m.prepare_timeout_s = 60.0
