@@ -15,7 +15,8 @@ through its socket.  The fault is real, made from outside the daemon at the row'
   Cleared by unmounting it.
 
 Phases: ``before`` (the fault is there when ``run.start`` comes), ``upload`` (at the first
-upload progress event), ``acquiring`` (after the run has acquired ``MID_FRAMES`` frames: on the
+upload progress event), ``armed`` (a monitor run, once it is armed: its background is stored,
+the stage is carrying the object in), ``acquiring`` (after the run has acquired ``MID_FRAMES`` frames: on the
 *realtime* bench clock at 2 kHz, so the acquisition lasts 2.6 s and the phase can be hit from
 outside; the fast bench acquires a 32 x 32 run in about a millisecond of wall time),
 ``finishing`` (every sample is on disk, the stage program still runs: the fault hits the stage
@@ -82,6 +83,9 @@ TMPFS_SIZE = "96m"  # > the 64 MB margin the pre-checks ask for, small enough to
 NOBODY = 65534
 
 TRACK = {"mode": "track", "frames": FRAMES, "steps": 4, "stage": {"kind": "none"}}
+#: 'armed': background (2.6 s), then armed until the stage carries the object in (~1.3 s)
+MONITOR = {"mode": "monitor", "frames": FRAMES, "steps": 4, "arm_timeout_s": 30.0,
+           "stage": {"kind": "single_pass", "start_mm": 0.0, "end_mm": 40.0, "speed_mm_s": 10.0}}
 #: 'finishing': the samples are all in within ~50 ms, the stage program keeps the run open ~1.4 s
 TRACK_STAGE = {"mode": "track", "frames": FRAMES, "steps": 4,
                "stage": {"kind": "back_and_forth", "start_mm": 16.0, "end_mm": 30.0, "speed_mm_s": 20.0,
@@ -91,7 +95,7 @@ TRACK_STAGE = {"mode": "track", "frames": FRAMES, "steps": 4,
 @dataclass(frozen=True)
 class Row:
     fault: str    # disk_full | run_dir_deleted | state_dir_deleted | read_only | read_only_mount
-    phase: str    # before | upload | acquiring | finishing
+    phase: str    # before | upload | armed | acquiring | finishing
     outcome: str  # recovered | degraded | failed | refused
     code: str = ""  # the errno name the reason / refusal must carry
     why: str = ""   # one line: why this outcome
@@ -102,7 +106,7 @@ class Row:
 
     @property
     def clock(self) -> str:
-        return "realtime" if self.phase in ("upload", "acquiring") else "fast"
+        return "realtime" if self.phase in ("upload", "armed", "acquiring") else "fast"
 
     @property
     def persistent(self) -> bool:
@@ -111,12 +115,14 @@ class Row:
 
     @property
     def request(self) -> dict:
-        return TRACK_STAGE if self.phase == "finishing" else TRACK
+        return {"finishing": TRACK_STAGE, "armed": MONITOR}.get(self.phase, TRACK)
 
 
 ROWS: tuple[Row, ...] = (
     Row("disk_full", "before", REFUSED, "ENOSPC", "run.start checks free space (space_needed)"),
     Row("disk_full", "upload", FAILED, "ENOSPC", "the pre-flight finds no room: nothing acquired"),
+    Row("disk_full", "armed", FAILED, "ENOSPC",
+        "the last gate before the DAQ streams finds no room: nothing acquired, the background kept"),
     Row("disk_full", "acquiring", FAILED, "ENOSPC",
         "acquisition stops at the first refused write; the delivered samples are held, "
         "written once the disk has room, then stop.json"),
@@ -401,7 +407,11 @@ def _inject_at_phase(setup: Setup, row: Row, log: list[str]) -> tuple[str | None
     run_id, refused = _start(setup, row.request)
     if refused is not None:
         return None, refused, at
-    if row.phase == "acquiring":
+    if row.phase == "armed":
+        s = _wait(lambda: (s := _status(setup))["state"] in ("armed", "acquiring", "idle") and s,
+                  "never armed")
+        at = {"state": s["state"]}
+    elif row.phase == "acquiring":
         s = _wait(lambda: (s := _status(setup))["state"] != "preparing" and (
             s["state"] != "acquiring" or s["frames_done"] >= MID_FRAMES) and s, "never acquiring")
         at = {"state": s["state"], "frames_done": s["frames_done"]}
@@ -422,6 +432,8 @@ def _phase_hit(row: Row, at: dict, stop: dict | None) -> bool:
     if row.phase == "upload":
         return (at.get("upload_done") is not None and at["upload_done"] < at["upload_total"]) \
             or at.get("state") == "preparing"
+    if row.phase == "armed":
+        return at.get("state") == "armed" and (stop or {}).get("samples_delivered") == 0
     if row.phase == "acquiring":
         cut = row.fault != "disk_full" or (stop or {}).get("samples_delivered", L) < L
         return at.get("state") == "acquiring" and at.get("frames_done", FRAMES) < FRAMES and cut
@@ -503,6 +515,12 @@ def _row(row: Row, setup: Setup, d: DaemonProcess) -> dict:
     samples = store.read_samples(run_id) if run_id is not None else np.empty(0)
     out["readable"] = int(samples.size)
     out["lost"] = out["delivered"] - out["readable"]
+    if row.request["mode"] == "monitor" and run_id is not None:  # the background is acquired data too
+        bg = store.read_background(run_id)
+        shown = any(e["message"] == "background -> armed" for e in store.read_events(run_id))
+        out["background_delivered"] = L if shown else 0  # the background phase reads all L or raises
+        out["background_readable"] = 0 if bg is None else int(bg.size)
+        out["lost"] += out["background_delivered"] - out["background_readable"]
     out["left_a_run"] = len(store.list_runs()) > n_before if run_id is None else None
     events = store.read_events(run_id) if run_id is not None else []
     out["warnings"] = [e["message"] for e in events if e["kind"] in ("warning", "error")]
@@ -516,6 +534,9 @@ def _row(row: Row, setup: Setup, d: DaemonProcess) -> dict:
         out["next"] = _idle(setup)["last_result"]
         ref = store.read_samples(nxt)
         out["prefix"] = bool(samples.size <= ref.size and np.array_equal(samples, ref[:samples.size]))
+        if out.get("background_readable"):
+            out["background_same"] = bool(np.array_equal(store.read_background(run_id),
+                                                          store.read_background(nxt)))
     else:
         out["next"] = {"refused": str(nxt_refused)}
         out["prefix"] = False
@@ -554,6 +575,8 @@ def _judge(row: Row, out: dict) -> dict:
         checks["refused_during_fault"] = out["refused_during_fault"]
         problem = (out.get("status_during") or {}).get("problem") or out["status_problem_seen"] or ""
         checks["status_names_errno"] = row.code in problem
+    if "background_same" in out:
+        checks["background_same"] = out["background_same"]
     if "plan_restored" in out:
         checks["plan_restored"] = out["plan_restored"]
     out["checks"] = checks
