@@ -114,6 +114,7 @@ class DaemonConfig:
     max_output_bytes: int = MAX_OUTPUT_BYTES
     max_loop_lag: float | None = None   # None: one watchdog interval
     call_stall_timeout: float | None = None
+    socket_check_interval: float = 1.0  # a removed socket file is bound again (rm -rf of its dir)
 
     @classmethod
     def from_any(cls, obj: Any) -> DaemonConfig:
@@ -239,6 +240,7 @@ class Daemon:
             return EXIT_FAILED
         rc = EXIT_OK
         watchdog_task = loop.create_task(self._watchdog())
+        socket_task = loop.create_task(self._keep_socket())
         try:
             notify.ready(f"listening on {self.config.socket_path}")
             self.ready.set()
@@ -247,9 +249,10 @@ class Daemon:
             await self._stop.wait()
             rc = await self._graceful_stop()
         finally:
-            watchdog_task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await watchdog_task
+            for task in (watchdog_task, socket_task):
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
             await self.server.close()
             self._aux.shutdown(wait=False, cancel_futures=True)
         log.info("daemon.exit", code=rc)
@@ -300,6 +303,15 @@ class Daemon:
             log.error("daemon.handlers_shutdown_failed", error=f"{type(exc).__name__}: {exc}")
         self.broadcast({"type": "daemon.stopped", "reason": reason})
         return rc
+
+    async def _keep_socket(self) -> None:
+        while True:
+            await asyncio.sleep(self.config.socket_check_interval)
+            try:
+                await self.server.restore_socket()
+            except Exception as exc:  # tried again next interval
+                log.error("daemon.socket_restore_failed", path=self.config.socket_path,
+                          error=f"{type(exc).__name__}: {exc}")
 
     async def _watchdog(self) -> None:
         interval = notify.watchdog_interval()

@@ -549,6 +549,28 @@ class RpcServer:
         log.info("rpc.listening", path=self.socket_path, mode=f"{self.socket_mode:04o}", gid=st.st_gid,
                  max_clients=self.max_clients)
 
+    async def restore_socket(self) -> bool:
+        """Bind again when the socket file was removed (``rm -rf`` of the directory that holds it,
+        e.g. a state dir the socket lives in): otherwise the daemon runs on with no way in.
+        Connections already open are not touched.  True when it re-bound."""
+        if self._server is None or not self._server.is_serving() or self._loop is None:
+            return False
+        try:
+            os.lstat(self.socket_path)
+            return False  # there (ours, or someone else's: never taken over)
+        except FileNotFoundError:
+            pass
+        os.makedirs(os.path.dirname(self.socket_path) or ".", exist_ok=True)
+        sock = bind_unix_socket(self.socket_path, mode=self.socket_mode, group=self.socket_group,
+                                backlog=self.max_clients)
+        st = os.stat(self.socket_path)
+        old, self._inode = self._server, (st.st_dev, st.st_ino)
+        self._server = await self._loop.create_unix_server(lambda: Connection(self), sock=sock,
+                                                           backlog=self.max_clients)
+        old.close()
+        log.warning("rpc.socket_restored", path=self.socket_path, reason="the socket file was removed")
+        return True
+
     def stop_accepting(self) -> None:
         if self._server is not None:
             self._server.close()

@@ -73,3 +73,41 @@ def test_a_close_that_raises_does_not_wedge_the_manager(tmp_path, monkeypatch):
     monkeypatch.setattr(storage.RunWriter, "close", real)
     m.start(runs.RunRequest(mode="track", frames=50))
     assert m.wait(60)["status"] == "success"
+
+
+def test_the_whole_state_dir_deleted_with_the_socket_in_it(tmp_path):
+    """The shipped sim config keeps control.sock inside state_dir: ``rm -rf`` of the state dir
+    removes the socket too.  Open connections keep answering; the daemon binds the socket again
+    (every socket_check_interval) and re-creates runs/ at the next run.start."""
+    import shutil
+    import time
+
+    from harness import DaemonProcess
+    from test_faults_process import write_config
+
+    from fsitrack.service.client import Client, DaemonNotRunning
+
+    cfg = write_config(tmp_path)
+    d = DaemonProcess(cfg)
+    try:
+        with d.client() as before:
+            assert before.call("status")["state"] == "idle"
+            shutil.rmtree(tmp_path / "state")
+            assert not d.socket.exists()
+            assert before.call("status")["state"] == "idle"  # an open connection is not touched
+        deadline = time.monotonic() + R.WAIT  # failure guard only
+        while True:
+            try:
+                with Client(d.socket, timeout=10) as c:
+                    status = c.call("status")
+                break
+            except (DaemonNotRunning, OSError):
+                assert time.monotonic() < deadline, "the socket was never bound again"
+                time.sleep(0.05)
+        assert status["state"] == "idle" and d.proc.poll() is None
+        run_id = d.call("run.start", **R.TRACK)["run_id"]
+        assert d.wait_state({"idle"})["last_result"]["status"] == "success"
+        events = [e["message"] for e in R.RunStore(tmp_path / "state").read_events(run_id)]
+        assert any("was missing" in m and "re-created" in m for m in events)
+    finally:
+        d.stop()
