@@ -957,11 +957,10 @@ class RunWriter:
         while True:
             now = time.monotonic()
             timeout = None
-            if unsynced_since is not None:
+            if self._error is not None:  # the retry interval paces the attempts, not the fsync deadline
+                timeout = max(0.0, self._next_retry - now)
+            elif unsynced_since is not None:
                 timeout = max(0.0, unsynced_since + self.fsync_interval - now)
-            if self._error is not None:
-                until = max(0.0, self._next_retry - now)
-                timeout = until if timeout is None else min(timeout, until)
             try:
                 item = self._q.get(timeout=timeout)
             except queue.Empty:

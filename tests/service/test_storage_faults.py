@@ -166,6 +166,36 @@ def test_run_directory_deleted_under_the_writer_is_rebuilt_from_the_open_files(s
     assert not (w.path / "writer.lock").exists() or store.recover_interrupted() == []
 
 
+def test_a_writer_waiting_for_the_disk_does_not_spin(store, monkeypatch):
+    """While the disk refuses, the writer thread wakes once per retry, not in a busy loop (the
+    overdue fsync deadline must not make its queue wait time out at once, over and over)."""
+    w = store.create_run("monitor", {}, retry_interval=0.2, fsync_interval=0.01)
+    attempts = []
+    real_attempt = w._attempt
+
+    def counted(*a, **kw):
+        attempts.append(1)
+        return real_attempt(*a, **kw)
+
+    monkeypatch.setattr(w, "_attempt", counted)
+    gets = []
+    real_get = w._q.get
+
+    def counted_get(*a, **kw):
+        gets.append(1)
+        return real_get(*a, **kw)
+
+    monkeypatch.setattr(w._q, "get", counted_get)
+
+    def full_disk(fd, data):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(storage, "_os_write", full_disk)
+    w.append_samples(0, np.arange(10.0))
+    wait_for(lambda: len(attempts) >= 4, "the writer stopped retrying")
+    assert len(gets) <= 3 * len(attempts) + 10, (len(gets), len(attempts))  # a spin: thousands
+
+
 def test_held_memory_is_bounded_and_a_refused_block_is_said(store, monkeypatch):
     w = store.create_run("monitor", {}, max_held_bytes=1000, retry_interval=3600.0)
     def full_disk(fd, data):
