@@ -86,10 +86,12 @@ TRACK = {"mode": "track", "frames": FRAMES, "steps": 4, "stage": {"kind": "none"
 #: 'armed': background (2.6 s), then armed until the stage carries the object in (~1.3 s)
 MONITOR = {"mode": "monitor", "frames": FRAMES, "steps": 4, "arm_timeout_s": 30.0,
            "stage": {"kind": "single_pass", "start_mm": 0.0, "end_mm": 40.0, "speed_mm_s": 10.0}}
-#: 'finishing': the samples are all in within ~50 ms, the stage program keeps the run open ~1.4 s
+#: 'finishing': once warm, the samples are all in within ~50 ms and the stage program keeps the
+#: run acquiring ~1 s more (the row makes one warm-up run first: the first run of a daemon
+#: compiles the pipeline and takes seconds over its samples, eating that window)
 TRACK_STAGE = {"mode": "track", "frames": FRAMES, "steps": 4,
                "stage": {"kind": "back_and_forth", "start_mm": 16.0, "end_mm": 30.0, "speed_mm_s": 20.0,
-                         "legs": 20}}
+                         "legs": 40}}
 
 
 @dataclass(frozen=True)
@@ -488,6 +490,11 @@ def run_row(row: Row, workdir: Path | None = None) -> dict:
 
 def _row(row: Row, setup: Setup, d: DaemonProcess) -> dict:
     log: list[str] = []
+    if row.phase == "finishing":  # warm-up (see TRACK_STAGE)
+        _, refused = _start(setup, row.request)
+        if refused is not None:
+            raise RuntimeError(f"the warm-up run was refused: {refused}")
+        _idle(setup)
     n_before = len(RunStore(setup.state).list_runs())
     run_id, refused, at = _inject_at_phase(setup, row, log)
     out: dict[str, Any] = {"injected": log, "at": at, "run_id": run_id,
