@@ -153,6 +153,28 @@ def test_limit_hit(stage: ZaberStage, emulator: ZaberEmulator) -> None:
     assert info.value.flag == "WL"
 
 
+def test_stop_motion_stops_the_move_under_way_where_it_is_then(stage, emulator, bench) -> None:
+    stage.home()
+    stage.move_abs(80.0, wait=False)
+    t = bench.clock.now() + 0.2
+    planned = emulator.position_mm(t + 0.005)  # where the unchanged plan has the stage 5 ms later
+    assert 0.0 < planned < 80.0
+    emulator.stop_motion(at=t, flag="FS")
+    with pytest.raises(MovementFailed) as info:
+        stage.wait_idle()
+    assert info.value.flag == "FS"
+    assert stage.position_mm() == pytest.approx(planned, abs=1e-3)
+
+
+def test_stop_motion_with_nothing_moving_stops_the_next_move(stage, emulator) -> None:
+    stage.home()
+    emulator.stop_motion(flag="WL")
+    with pytest.raises(MovementFailed) as info:
+        stage.move_abs(30.0)
+    assert info.value.flag == "WL"
+    assert 0.0 < stage.position_mm() < 1.0  # 5 ms into the move, from rest
+
+
 def test_critical_fault_flag(stage: ZaberStage, emulator: ZaberEmulator) -> None:
     stage.home()
     emulator.raise_flag("FF")
@@ -167,6 +189,18 @@ def test_garbage_lines_skipped_and_logged(stage, emulator, caplog) -> None:
         assert stage.position_mm() == pytest.approx(100.0, abs=MICROSTEP_MM)
     assert stage.transport.garbage_count >= 2
     assert any("garbage" in r.getMessage() for r in caplog.records)
+
+
+def test_a_timeout_says_when_its_request_was_asked_for(stage, emulator, bench) -> None:
+    """On the stage's clock (bench time here), taken when the caller asked: a run uses it to
+    tell a stage lost during the acquisition from one lost after its last sample."""
+    stage.home()  # bench time passes while homing
+    emulator.silence()
+    asked = bench.clock.now()
+    assert asked > 0
+    with pytest.raises(StageTimeout) as info:
+        stage.position_mm()
+    assert info.value.asked_at == asked == pytest.approx(bench.clock.now())
 
 
 def test_silence_times_out(stage: ZaberStage, emulator: ZaberEmulator) -> None:
