@@ -91,6 +91,7 @@ NO_RUN = -32001               # run.stop / run.abort with no active run
 NOT_FOUND = -32002            # runs.get with an unknown id; data: {"run_id": ...}
 DEVICE_UNAVAILABLE = -32003   # a device the call needs is missing or failed; data: {"device": ...}
 BAD_RUN_PARAMS = -32004       # run parameters valid JSON-RPC-wise but rejected by the run manager
+STORAGE_UNAVAILABLE = -32005  # the state dir cannot take a run now; data: {"dir", "errno", "code"}
 TOO_MANY_CLIENTS = -32010     # sent (with id null) just before the connection is closed
 SHUTTING_DOWN = -32011        # the daemon is stopping and accepts no new work
 
@@ -99,6 +100,7 @@ ERROR_NAMES = {
     INVALID_PARAMS: "invalid params", INTERNAL_ERROR: "internal error",
     RUN_IN_PROGRESS: "run already in progress", NO_RUN: "no run in progress", NOT_FOUND: "not found",
     DEVICE_UNAVAILABLE: "device unavailable", BAD_RUN_PARAMS: "bad run parameters",
+    STORAGE_UNAVAILABLE: "storage unavailable",
     TOO_MANY_CLIENTS: "too many clients", SHUTTING_DOWN: "daemon is shutting down",
 }
 __doc__ += "\n".join(f"    {code:6d}  {name}" for code, name in ERROR_NAMES.items()) + "\n"
@@ -581,6 +583,28 @@ class RpcServer:
                                                            backlog=self.max_clients)
         log.info("rpc.listening", path=self.socket_path, mode=f"{self.socket_mode:04o}", gid=st.st_gid,
                  max_clients=self.max_clients)
+
+    async def restore_socket(self) -> bool:
+        """Bind again when the socket file was removed (``rm -rf`` of the directory that holds it,
+        e.g. a state dir the socket lives in): otherwise the daemon runs on with no way in.
+        Connections already open are not touched.  True when it re-bound."""
+        if self._server is None or not self._server.is_serving() or self._loop is None:
+            return False
+        try:
+            os.lstat(self.socket_path)
+            return False  # there (ours, or someone else's: never taken over)
+        except FileNotFoundError:
+            pass
+        os.makedirs(os.path.dirname(self.socket_path) or ".", exist_ok=True)
+        sock = bind_unix_socket(self.socket_path, mode=self.socket_mode, group=self.socket_group,
+                                backlog=self.max_clients)
+        st = os.stat(self.socket_path)
+        old, self._inode = self._server, (st.st_dev, st.st_ino)
+        self._server = await self._loop.create_unix_server(lambda: Connection(self), sock=sock,
+                                                           backlog=self.max_clients)
+        old.close()
+        log.warning("rpc.socket_restored", path=self.socket_path, reason="the socket file was removed")
+        return True
 
     def stop_accepting(self) -> None:
         if self._server is not None:
