@@ -131,14 +131,23 @@ ROWS: tuple[Row, ...] = (
     Row("disk_full", "finishing", DEGRADED, "ENOSPC",
         "every sample is on disk; results not written (rebuild with fsitrack reconstruct); "
         "stage log, events and stop.json held and written later"),
+    Row("run_dir_deleted", "upload", RECOVERED, "",
+        "the writer re-creates the directory from its open files at the next fsync"),
     Row("run_dir_deleted", "acquiring", RECOVERED, "",
+        "the writer re-creates the directory from its open files at the next fsync"),
+    Row("run_dir_deleted", "finishing", RECOVERED, "",
         "the writer re-creates the directory from its open files at the next fsync"),
     Row("state_dir_deleted", "before", RECOVERED, "", "run.start re-creates runs/"),
     Row("state_dir_deleted", "acquiring", RECOVERED, "",
         "the writer re-creates state dir, runs/ and the run from its open files"),
     Row("read_only", "before", REFUSED, "EACCES", "run.start probes runs/ with a file"),
+    Row("read_only", "upload", DEGRADED, "EACCES",
+        "the run's files are already open, so every sample is stored; results not written; "
+        "stop.json written once writable"),
     Row("read_only", "acquiring", DEGRADED, "EACCES",
         "open files keep taking samples; results not written; stop.json written once writable"),
+    Row("read_only", "finishing", DEGRADED, "EACCES",
+        "every sample is on disk; results not written; stop.json written once writable"),
     Row("read_only_mount", "before", REFUSED, "EROFS", "run.start probes runs/ with a file"),
 )
 
