@@ -15,6 +15,7 @@ lost, daemon alive, next run ok.  Last line: one JSON object
     python bench/reliability.py            # 32 x 32 FOV
     python bench/reliability.py --full     # 128 x 128 FOV (adds the DAQ overflow while acquiring)
     python bench/reliability.py --kills 50 # also the SIGKILL series through the daemon
+    python bench/reliability.py --no-storage  # device rows only (the storage rows take ~8 min)
 
 ``tests/reliability/test_faults_daemon.py`` runs the same rows through one daemon;
 ``tests/reliability/test_faults_matrix.py`` runs them in-process (``run_row_inprocess``,
@@ -410,6 +411,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--kills", type=int, default=0, help="also N SIGKILLs through the daemon")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--only", default=None, help="run the rows whose id (fault@phase) contains this")
+    ap.add_argument("--no-storage", action="store_true",
+                    help="skip the storage rows (bench/storage_faults.py: disk full, state dir deleted or "
+                         "read-only; about 8 min, partly on the realtime clock)")
     a = ap.parse_args(argv)
     logging.getLogger().setLevel(logging.ERROR)
     M = 128 if a.full else 32
@@ -425,6 +429,17 @@ def main(argv: list[str] | None = None) -> int:
     print(table(results))
     summary = {"rows": len(results), "held": sum(r["held"] for r in results),
                "samples_lost": sum(r["samples_lost"] for r in results)}
+    if not a.no_storage:  # the storage rows: their own runner and table, the same totals
+        import storage_faults as sf
+
+        stored = [sf.run_row(row) for row in sf.ROWS if a.only is None or a.only in row.id]
+        ran = [r for r in stored if not r.get("skipped")]
+        print()
+        print(sf.table(stored))
+        summary.update(rows=summary["rows"] + len(ran),
+                       held=summary["held"] + sum(bool(r["held"]) for r in ran),
+                       samples_lost=summary["samples_lost"] + sum(r["lost"] for r in ran),
+                       storage_skipped=len(stored) - len(ran))
     if a.kills:
         import test_faults_process as proc
 
