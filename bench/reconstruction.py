@@ -4,7 +4,7 @@ ours: 2000 phase-corrected coefficients into a fresh spectrum, then the image
 (and image + edges).  Had_GI / Had_PGI: the same experiment's Hadamard data,
 including building the motion-compensated system, as in the paper's Table I.
 Goals: image <= 3x ifft2, image + edges <= 5x; the Wiener filter step (noise
-estimate from the 4-step redundancy + power-law fit + shrinkage, on the same
+estimate from the 4-step redundancy + local power + shrinkage, on the same
 spectrum) <= 3x ifft2 (``wiener_vs_ifft2``); paper: Had_GI 112x and Had_PGI
 37,500x ours.
 

@@ -375,7 +375,7 @@ class FramePipeline:
         if filter == "wiener":
             noise = self.coefficient_noise()
             if np.isfinite(noise):
-                S, _ = wiener.wiener_spectrum(S, noise)
+                S = wiener.wiener_spectrum(S, noise)
         return r, S
 
     def image(self, final: bool | None = None, filter: str | None = None) -> np.ndarray:

@@ -19,12 +19,17 @@ Both quantities come from the data alone:
   illumination, and the spread of their difference from frame to frame is the
   noise.  The spread is a median absolute deviation, so it is not pulled by
   outliers;
-* **signal** ``P(k) = A |k|^-beta``, a radially averaged power law (natural
-  images have ``beta`` near 2 [2]) fitted in log-log to the ring means of
-  ``|C|^2 - sigma_c^2`` over the rings the signal dominates
-  (:func:`fit_power_law`); where a ring's own mean excess is significantly
-  larger than the law (sharp edges), the ring's excess is used instead, so
-  the filter does not shrink signal the data show is there.
+* **signal** ``P(k)`` from the measured spectrum itself: the mean of
+  ``|C|^2`` over the measured coefficients in a ``5 x 5`` window around each
+  one (a locally averaged periodogram, :func:`local_power`) less the noise,
+  ``P = max(L - sigma_c^2, 0)``, so the gain is ``g = max(0, 1 - sigma_c^2 / L)``
+  (:func:`wiener_gain`, spectral subtraction [2]).  A local rather than a ring
+  average follows the anisotropy of an object's spectrum (edges put their
+  power along lines); and the gain tends to the identity as the estimated
+  noise becomes negligible, so the filter never trades a visible loss of
+  signal for a negligible gain in noise (at 60 dB a ring-averaged power-law
+  model lost 0.006 dB against the plain iFFT on 3 seeds of 5; this gains
+  0.01-0.09 dB).
 
 DC is kept as measured (``g = 1``); unmeasured coefficients stay zero.  The
 edges (paper Eq. 10) are taken from the same filtered spectrum.
@@ -34,24 +39,21 @@ References
 .. [1] N. Wiener, *Extrapolation, Interpolation, and Smoothing of Stationary
    Time Series* (MIT Press, 1949); in the form used here, R. C. Gonzalez,
    R. E. Woods, *Digital Image Processing*, 4th ed., Sec. 5.8.
-.. [2] D. J. Field, "Relations between the statistics of natural images and
-   the response properties of cortical cells", JOSA A 4, 2379 (1987).
+.. [2] J. S. Lim, *Two-Dimensional Signal and Image Processing*
+   (Prentice Hall, 1990), Ch. 9 (image restoration: Wiener filtering with
+   estimated power spectra, spectral subtraction).
 .. [3] Seed paper, Sec. II, Eq. (3) and (8).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from functools import lru_cache
-
+import numba
 import numpy as np
 
 from .patterns import B0
 
 #: Normal-consistency factor of the median absolute deviation.
 MAD_TO_SIGMA = 1.482602218505602
-#: Ring means must exceed this multiple of ``sigma_c^2`` to enter the power-law fit.
-FIT_MIN_SNR = 1.0
 
 
 def robust_variance(r: np.ndarray) -> float:
@@ -119,84 +121,95 @@ def bucket_to_coefficient_variance(sigma2: float, steps: int, b0: float = B0) ->
     raise ValueError(f"steps must be 3 or 4, got {steps!r}")
 
 
-@lru_cache(maxsize=16)
-def _radius(N: int, M: int) -> np.ndarray:
-    """``|k|`` in cycles per FOV (square pixels: ``hypot(kx, ky M/N)``) in ``fft2`` layout."""
-    kx = np.fft.fftfreq(M) * M
-    ky = np.fft.fftfreq(N) * M
-    r = np.hypot(kx[None, :], ky[:, None])
-    r.setflags(write=False)
-    return r
+#: Half-width of the window over which the signal power is averaged: ``(2 r + 1)^2``
+#: coefficients (5 x 5).  Measured on the simulated experiment (30-60 dB, seeds 0-4):
+#: r = 1, 2, 3 give +5.6/+6.3/+6.4 dB at 30 dB and +3.7/+3.8/+3.8 dB at 40 dB over plain.
+WINDOW_HALF = 2
 
 
-@dataclass(frozen=True)
-class PowerLaw:
-    """``P(k) = amplitude * |k|^-beta`` (ring-averaged signal power)."""
+@numba.njit(cache=True)
+def _local_power(spectrum: np.ndarray, r: int) -> np.ndarray:
+    """:func:`local_power` in one pass: row running sums of ``[|C|^2, measured]`` over the
+    rows that hold a measured coefficient, then the column sums at the measured points only."""
+    N, M = spectrum.shape
+    p = np.zeros((N, M))
+    m = np.zeros((N, M))
+    rows = np.zeros(N, dtype=np.bool_)
+    for y in range(N):
+        for x in range(M):
+            c = spectrum[y, x]
+            if c != 0 and (x != 0 or y != 0):  # DC is no frequency's power
+                p[y, x] = c.real * c.real + c.imag * c.imag
+                m[y, x] = 1.0
+                rows[y] = True
+    rp = np.zeros((N, M))
+    rm = np.zeros((N, M))
+    for y in range(N):
+        if not rows[y]:
+            continue
+        sp = 0.0
+        sm = 0.0
+        for d in range(-r, r + 1):
+            j = d + M if d < 0 else d
+            sp += p[y, j]
+            sm += m[y, j]
+        for x in range(M):
+            rp[y, x] = sp
+            rm[y, x] = sm
+            i = x + r + 1
+            i = i - M if i >= M else i
+            j = x - r
+            j = j + M if j < 0 else j
+            sp += p[y, i] - p[y, j]
+            sm += m[y, i] - m[y, j]
+    out = np.zeros((N, M))
+    for y in range(N):
+        if not rows[y]:
+            continue
+        for x in range(M):
+            if m[y, x] == 0.0:
+                continue
+            sp = 0.0
+            sm = 0.0
+            for d in range(-r, r + 1):
+                k = y + d
+                k = k + N if k < 0 else (k - N if k >= N else k)
+                sp += rp[k, x]
+                sm += rm[k, x]
+            out[y, x] = sp / sm
+    return out
 
-    amplitude: float
-    beta: float
-    rings_used: int
 
-    def __call__(self, k: np.ndarray) -> np.ndarray:
-        return self.amplitude * np.power(k, -self.beta)
+def local_power(spectrum: np.ndarray, r: int = WINDOW_HALF) -> np.ndarray:
+    """Mean ``|C|^2`` of the measured coefficients in the ``(2 r + 1)^2`` window around each one.
 
-
-def fit_power_law(radius: np.ndarray, power: np.ndarray, noise: float) -> PowerLaw | None:
-    """Fit ``|C|^2 - noise = A |k|^-beta`` to ring means (weighted log-log least squares).
-
-    Parameters
-    ----------
-    radius : (n,) |k| of measured non-DC coefficients (cycles per FOV)
-    power : (n,) |C|^2 of those coefficients
-    noise : sigma_c^2
-
-    Returns
-    -------
-    PowerLaw, or ``None`` when fewer than two rings are signal-dominated
-    (mean above ``(1 + FIT_MIN_SNR) * noise``).
+    The locally averaged periodogram [2]: ``L(k) = sum_W |C|^2 / #measured(W)``
+    at every measured non-DC coefficient ``k`` (0 elsewhere), the window
+    wrapping around as the DFT does (``r < N, M``).  It follows the spectrum's
+    anisotropy (an object's edges put their power along lines) where a ring
+    average spreads it over the ring.  Unmeasured coefficients (exact zeros)
+    count neither in the sum nor in the number, nor does DC.
     """
-    ring = np.floor(radius + 0.5).astype(np.int64)
-    n = np.bincount(ring)
-    s = np.bincount(ring, weights=power)
-    ok = n > 0
-    idx = np.flatnonzero(ok)
-    mean = s[idx] / n[idx]
-    excess = mean - noise
-    use = (excess > FIT_MIN_SNR * noise) & (idx > 0)
-    if np.count_nonzero(use) < 2:
-        return None
-    x = np.log(idx[use].astype(np.float64))
-    y = np.log(excess[use])
-    w = n[idx[use]].astype(np.float64)
-    xm = np.sum(w * x) / w.sum()
-    ym = np.sum(w * y) / w.sum()
-    sxx = np.sum(w * (x - xm) ** 2)
-    if sxx <= 0.0:
-        return None
-    slope = np.sum(w * (x - xm) * (y - ym)) / sxx
-    return PowerLaw(float(np.exp(ym - slope * xm)), float(-slope), int(np.count_nonzero(use)))
+    return _local_power(np.ascontiguousarray(spectrum, dtype=np.complex128), int(r))
 
 
-def _ring_excess(radius: np.ndarray, power: np.ndarray, noise: float) -> np.ndarray:
-    """Per coefficient, its ring's mean ``|C|^2 - noise`` where that is significant, else 0.
+def wiener_gain(local: np.ndarray, noise: float) -> np.ndarray:
+    """Empirical Wiener gain ``g = P / (P + sigma_c^2)`` with ``P = max(L - sigma_c^2, 0)``.
 
-    Significant: above three standard errors of a noise-only ring mean
-    (``3 noise / sqrt(n)`` for ``n`` coefficients, ``|C|^2`` of complex
-    Gaussian noise being exponential).  Where the measured ring clearly holds
-    more power than the power law predicts (sharp edges, texture), this keeps
-    the filter from shrinking real signal.
+    With the measured power ``L = P + sigma_c^2`` this is
+    ``g = max(0, 1 - sigma_c^2 / L)`` [1, 2] (spectral subtraction): 0 where
+    the window holds no more than noise, and ``g -> 1`` wherever ``L > 0`` as
+    ``sigma_c^2 -> 0``, so with negligible noise the filter is the identity
+    and the image the plain iFFT's.
     """
-    ring = np.floor(radius + 0.5).astype(np.int64)
-    n = np.bincount(ring)
-    s = np.bincount(ring, weights=power)
+    local = np.asarray(local, dtype=np.float64)
     with np.errstate(invalid="ignore", divide="ignore"):
-        excess = s / n - noise
-        sig = excess > 3.0 * noise / np.sqrt(n)
-    return np.where(sig, excess, 0.0)[ring]
+        g = 1.0 - noise / local
+    return np.where(local > noise, g, 0.0)
 
 
-def wiener_spectrum(spectrum: np.ndarray, noise: float) -> tuple[np.ndarray, PowerLaw | None]:
-    """Wiener-shrunk copy of a phase-corrected spectrum, ``g(k) C(k)``.
+def wiener_spectrum(spectrum: np.ndarray, noise: float, r: int = WINDOW_HALF) -> np.ndarray:
+    """Wiener-shrunk copy of a phase-corrected spectrum (paper Eq. 8), ``F_hat = g(k) C(k)`` [1].
 
     Parameters
     ----------
@@ -204,29 +217,20 @@ def wiener_spectrum(spectrum: np.ndarray, noise: float) -> tuple[np.ndarray, Pow
         Hermitian spectrum in ``fft2`` layout; exact zeros are unmeasured.
     noise : float
         ``sigma_c^2`` of one measured coefficient (:func:`coefficient_noise`).
+    r : int
+        Half-width of the power window (:func:`local_power`).
 
     Returns
     -------
-    filtered : (N, M) complex
+    (N, M) complex
         The spectrum with every measured non-DC coefficient multiplied by
-        ``P / (P + noise)``; the input itself when ``noise`` is not positive
-        or no power law could be fitted.
-    law : PowerLaw or None
-        The fitted signal power.
+        :func:`wiener_gain` of its :func:`local_power` (the window is
+        symmetric, so ``g(-k) = g(k)`` and the spectrum stays Hermitian); DC
+        kept as measured.  The input itself when ``noise`` is not positive.
     """
     if not noise > 0.0:
-        return spectrum, None
-    N, M = spectrum.shape
-    flat = spectrum.ravel()
-    idx = np.flatnonzero(flat)
-    idx = idx[idx != 0]  # DC kept as measured
-    k = _radius(N, M).ravel()[idx]
-    c = flat[idx]
-    p = c.real * c.real + c.imag * c.imag
-    law = fit_power_law(k, p, noise)
-    if law is None:
-        return spectrum, None
-    ps = np.maximum(law(k), _ring_excess(k, p, noise))
-    out = flat.copy()
-    out[idx] = c * (ps / (ps + noise))
-    return out.reshape(N, M), law
+        return spectrum
+    S = np.ascontiguousarray(spectrum, dtype=np.complex128)
+    out = S * wiener_gain(local_power(S, r), float(noise))  # 0 where unmeasured (L = 0)
+    out[0, 0] = S[0, 0]  # DC kept as measured
+    return out

@@ -38,28 +38,59 @@ def test_noise_from_the_tracking_sums_ignores_a_slow_drift(rng):
     assert wiener.robust_variance(d) > 10 * sigma**2  # without the difference it would not
 
 
-def test_power_law_fit_recovers_the_law(rng):
-    k = rng.uniform(1, 40, 4000)
-    true = 1e4 * k**-2.3
-    p = true * rng.exponential(1.0, k.size) + 0.0  # |C|^2 of a complex Gaussian is exponential
-    law = wiener.fit_power_law(k, p, noise=1e-6)
-    assert law.beta == pytest.approx(2.3, abs=0.1)
-    assert law.amplitude == pytest.approx(1e4, rel=0.3)
-    assert wiener.fit_power_law(k, np.full(k.size, 1.0), noise=5.0) is None  # all noise
+def test_local_power_is_the_windowed_mean_over_measured_coefficients(rng):
+    S = np.fft.fft2(rng.random((16, 16)))
+    S[5:12, :] = 0.0  # unmeasured rows
+    L = wiener.local_power(S, r=1)
+    p = np.abs(S) ** 2
+    m = (S != 0).astype(float)
+    p[0, 0] = m[0, 0] = 0.0  # DC is no frequency's power
+    for y, x in [(0, 1), (1, 0), (4, 0), (4, 15), (12, 3), (15, 15), (0, 15)]:
+        rows, cols = np.arange(y - 1, y + 2) % 16, np.arange(x - 1, x + 2) % 16  # wraps as the DFT
+        want = p[np.ix_(rows, cols)].sum() / m[np.ix_(rows, cols)].sum()
+        assert L[y, x] == pytest.approx(want, rel=1e-12), (y, x)
+    assert np.all(L[S == 0] == 0) and L[0, 0] == 0  # defined at the measured non-DC coefficients
+
+
+def test_gain_is_spectral_subtraction_and_tends_to_identity():
+    local = np.array([0.5, 1.0, 2.0, 10.0, 1e6])
+    np.testing.assert_allclose(wiener.wiener_gain(local, 1.0), [0.0, 0.0, 0.5, 0.9, 1 - 1e-6])
+    for noise in (1e-3, 1e-6, 1e-9):  # 1 - g shrinks in proportion to the noise
+        assert np.max(1.0 - wiener.wiener_gain(local, noise)) == pytest.approx(noise / 0.5)
+
+
+def test_wiener_never_worse_with_tiny_noise(rng):
+    """A sparse, anisotropic object (bars: power along lines of the spectrum) with noise a
+    millionth of its weakest measured coefficient's power: the filter must be the identity to
+    that order, so the image is no further from the truth than the plain iFFT's."""
+    M = 32
+    truth = np.zeros((M, M))
+    truth[8:24, 10:12] = 1.0
+    truth[14:16, 4:28] = 0.6
+    T = np.fft.fft2(truth)
+    k = np.hypot(*np.meshgrid(np.fft.fftfreq(M) * M, np.fft.fftfreq(M) * M))
+    T[k > 10] = 0.0  # the measured disk
+    weakest = np.min(np.abs(T[T != 0]) ** 2)
+    sigma2 = 1e-6 * weakest
+    noise = np.fft.fft2(rng.normal(0, np.sqrt(sigma2 / M**2), (M, M)))  # Hermitian, E|n|^2 = sigma2
+    C = np.where(T != 0, T + noise, 0.0)
+    out = wiener.wiener_spectrum(C, sigma2)
+    err = lambda S: np.mean((np.fft.ifft2(S).real - truth) ** 2)  # noqa: E731
+    np.testing.assert_allclose(out, C, rtol=1e-5, atol=0)
+    assert err(out) <= err(C) * (1 + 1e-9)
 
 
 def test_wiener_only_shrinks_measured_coefficients(rng):
     S = np.fft.fft2(rng.random((16, 16)))
     S[5:12, :] = 0.0  # unmeasured rows (ky = 5..11 is closed under conjugation for N = 16)
-    out, law = wiener.wiener_spectrum(S, noise=1.0)
-    assert law is not None
+    out = wiener.wiener_spectrum(S, noise=1.0)
     assert out[0, 0] == S[0, 0]
     assert np.all(out[S == 0] == 0)
     assert np.all(np.abs(out) <= np.abs(S) + 1e-12)
+    assert np.any(np.abs(out) < np.abs(S) - 1e-9)
     np.testing.assert_allclose(out, np.conj(out[np.mod(-np.arange(16), 16)][:, np.mod(-np.arange(16), 16)]),
                                atol=1e-12)  # still Hermitian: the image stays real
-    same, none = wiener.wiener_spectrum(S, noise=0.0)
-    assert same is S and none is None
+    assert wiener.wiener_spectrum(S, noise=0.0) is S
 
 
 def _noisy_run(simulate, scene, snr, seed, M=32, steps=4, tracking=True):
@@ -117,3 +148,4 @@ def test_bad_filter_name_is_refused(simulate, scene, full, rng):
     with pytest.raises(ValueError, match="filter must be one of"):
         FramePipeline(simulate(full(16, 16), scene(16, 16, rng.random((3, 3))), 1.0, 1.0).layout,
                       filter="median")
+
