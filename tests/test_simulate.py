@@ -35,9 +35,29 @@ def test_experiment_json_and_pictures(tmp_path, capsys):
         assert r["ours_smoothed_motion"]["psnr_db"] >= r["methods"]["ours"]["psnr_db"]
     assert m["had_gi"]["time_s"] >= 100 * ours["time_s"]
     assert 30.0 < doc["snr_for_paper_ours_psnr_db"] < 80.0
-    for name in ("methods.png", "methods.csv", "summary.json", "ours/image.png", "ours/edges.png",
+    # the raw (Eq. 4) error is an offset (the first frame's noise) and a spread at the 3-step CRB
+    st = doc["raw_tracking_study"]
+    for r in st["rows"]:
+        assert r["rmse_px"] ** 2 == pytest.approx(r["offset_px"] ** 2 + r["spread_px"] ** 2, rel=1e-9)
+    assert st["spread_px"] == pytest.approx(st["crb_spread_px"], rel=0.05)
+    for name in ("methods.png", "tracking_noise.png", "methods.csv", "summary.json",
+                 "ours/image.png", "ours/edges.png",
                  "ours/trajectory.png", "ours/trajectory.csv"):
         assert (tmp_path / name).stat().st_size > 0, name
+
+
+@pytest.mark.slow
+def test_experiment_wiener_never_worse_at_50_and_60_db(tmp_path, capsys):
+    """Issue 13 item 1: the default image is never worse than the paper's, seed by seed, where the
+    noise is small (the ring-averaged power law lost 0.008 and 0.011 dB on seeds 0 and 3 at 60 dB)."""
+    rc = cli.main(["simulate", "experiment", "--seeds", "5", "--snr", "50", "60", "--out", str(tmp_path),
+                   "--json", "--quiet"])
+    assert rc == 0
+    for doc in json.loads(capsys.readouterr().out)["sweep"]:
+        for r in doc["per_seed"]:
+            m = r["methods"]
+            assert m["ours_wiener"]["psnr_db"] >= m["ours"]["psnr_db"], (doc["snr_db"], r["seed"])
+        assert doc["checks"]["ours_wiener_not_worse_every_seed"]
 
 
 def test_locate_quick(tmp_path, capsys):

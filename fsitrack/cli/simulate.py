@@ -84,6 +84,8 @@ def _sim_experiment(a, out: Path, progress: bool) -> dict:
         figures.experiment_panel(sub / "methods.png", d["truth"], d["images"], d["edges"],
                                  doc["per_seed"][-1], d["box"])
         figures.write_csv(sub / "methods.csv", [{"method": k, **v} for k, v in doc["methods"].items()])
+        figures.tracking_noise_figure(sub / "tracking_noise.png", doc["raw_tracking_study"],
+                                      doc["methods"]["fsi"]["psnr_db"], ex.PAPER["tracking_rmse_px"])
         pipe = d["pipe"]
         truth = {"dx_px": acq["true_dx"], "dy_px": acq["true_dy"]}
         write_results(sub / "ours", pipe.image(), pipe.edges(), pipe.trajectory(), acq["t_frame"],

@@ -51,6 +51,8 @@ PAPER = {
     "ours": {"psnr_db": 25.13, "ssim": 0.558, "time_s": 8e-3},
     "tracking_rmse_px": 0.5668,
 }
+#: Noise draws of :func:`raw_tracking_study` (0.05 s each).
+STUDY_SEEDS = 40
 METHODS = ("fsi", "had_gi", "had_pgi", "had_pgi_reg", "ours", "ours_wiener")
 
 
@@ -240,6 +242,7 @@ def run_seeds(cfg: ExperimentConfig, seeds: int, snr_db: float, progress: bool =
     doc = {"snr_db": snr_db, "seeds": [r["seed"] for r in per_seed], **_median_doc(per_seed),
            "per_seed": per_seed, "paper": PAPER, "noise_model": noise_model_text()}
     doc["snr_for_paper_ours_psnr_db"] = snr_for_psnr(acq, PAPER["ours"]["psnr_db"], seeds, cfg.seed)
+    doc["raw_tracking_study"] = raw_tracking_study(acq, snr_db, STUDY_SEEDS, cfg.seed)
     doc["checks"] = checks(doc)
     doc["_detail"] = detail
     return doc
@@ -268,6 +271,60 @@ def snr_for_psnr(acq: dict, target_db: float, seeds: int = 5, seed0: int = 0,
     return None
 
 
+def raw_tracking_study(acq: dict, snr_db: float, seeds: int = 40, seed0: int = 0) -> dict:
+    """Why the raw (Eq. 4-5) tracking RMSE at ``snr_db`` is a matter of the first frame's noise draw.
+
+    The raw displacement is ``d_n = p_n - p_0`` (Eq. 4), so its error is
+    ``e_n = eps_n - eps_0`` with ``eps_n`` the position error of frame ``n``, and exactly
+
+        RMSE^2 = |o|^2 + s^2,   o = -mean_n(e_n) = eps_0 - mean(eps),   s^2 = mean_n |e_n - mean(e)|^2:
+
+    a whole-trajectory offset ``o`` (the first frame's own error, against the
+    mean) and the frame-to-frame spread ``s``.  ``s`` is compared with the
+    Cramer-Rao spread of one frame's 3-step phase, ``(M / 2 pi)^2 sigma_t^2 / (2 |F(1/M, 0)|^2)``
+    per axis (:func:`fsitrack.kalman.position_variance`, ``sigma_t^2`` from the
+    added noise): the 3-step estimate solves three equations for three
+    unknowns, so it is the maximum-likelihood phase and no unbiased estimator
+    of one frame's position from its six buckets does better.  For each of ``seeds``
+    noise draws: ``rmse``, ``offset`` ``|o|`` and the plain image's PSNR
+    (ours), which the same offset shifts.
+    """
+    from fsitrack import kalman, wiener
+
+    cfg: ExperimentConfig = acq["cfg"]
+    lay = acq["ours"].layout
+    truth = acq["truth_image"]
+    sigma2 = forward.noise_sigma(acq["b_ours"], snr_db) ** 2
+    s2t = wiener.bucket_to_coefficient_variance(sigma2, 3)
+    rows = []
+    for k in range(seeds):
+        rng = _noise_rng(replace(cfg, seed=seed0 + k), snr_db)
+        pipe = FramePipeline(lay, filter="plain", motion="raw")
+        pipe.feed(forward.add_noise(acq["b_ours"], snr_db, rng))
+        ex, ey = pipe.dx - acq["true_dx"], pipe.dy - acq["true_dy"]
+        crb = np.mean(kalman.position_variance(pipe.amp[:, 0], s2t, cfg.M)
+                      + kalman.position_variance(pipe.amp[:, 1], s2t, cfg.N))
+        rows.append({
+            "seed": seed0 + k,
+            "rmse_px": metrics.trajectory_rmse(pipe.dx, pipe.dy, acq["true_dx"], acq["true_dy"]),
+            "offset_px": float(np.hypot(ex.mean(), ey.mean())),
+            "spread_px": float(np.sqrt(np.mean((ex - ex.mean()) ** 2 + (ey - ey.mean()) ** 2))),
+            "crb_spread_px": float(np.sqrt(crb)),
+            "ours_psnr_db": metrics.image_scores(pipe.image(), truth)["psnr_db"],
+        })
+    col = lambda key: np.array([r[key] for r in rows])  # noqa: E731
+    s = float(np.median(col("spread_px")))
+    target = PAPER["tracking_rmse_px"]
+    return {
+        "snr_db": snr_db, "seeds": seeds, "rows": rows,
+        "spread_px": s, "crb_spread_px": float(np.median(col("crb_spread_px"))),
+        "fraction_rmse_at_or_below_paper": float(np.mean(col("rmse_px") <= target)),
+        "offset_limit_px": float(np.sqrt(max(target**2 - s**2, 0.0))),
+        "median_rmse_px": float(np.median(col("rmse_px"))),
+        "ours_psnr_median_db": float(np.median(col("ours_psnr_db"))),
+    }
+
+
 def report_text(doc: dict) -> str:
     """The Table I report of :func:`run_seeds` for a person: medians, per seed, the paper beside."""
     lines = [f"SNR {doc['snr_db']:g} dB, seeds {doc['seeds']} ({doc['noise_model']})",
@@ -288,6 +345,15 @@ def report_text(doc: dict) -> str:
     smo = " ".join(f"{r['tracking_rmse_smoothed_px']:.3f}" for r in doc["per_seed"])
     lines.append(f"  tracking RMSE raw {doc['tracking_rmse_px']:.4f} px ({raw}), smoothed "
                  f"{doc['tracking_rmse_smoothed_px']:.4f} px ({smo}); paper {PAPER['tracking_rmse_px']}")
+    st = doc.get("raw_tracking_study")
+    if st:
+        lines.append(
+            f"  raw tracking over {st['seeds']} seeds: RMSE^2 = offset^2 + spread^2, spread "
+            f"{st['spread_px']:.3f} px (Cramer-Rao {st['crb_spread_px']:.3f} px: the 3-step phase is "
+            f"the ML estimate), so RMSE <= {PAPER['tracking_rmse_px']} needs the first frame's offset "
+            f"<= {st['offset_limit_px']:.3f} px; {100 * st['fraction_rmse_at_or_below_paper']:.0f} % of "
+            f"seeds meet it (median {st['median_rmse_px']:.3f} px); plain ours over the same seeds: "
+            f"median {st['ours_psnr_median_db']:.2f} dB")
     s = doc["snr_for_paper_ours_psnr_db"]
     lines.append(f"  plain ours reaches the paper's {PAPER['ours']['psnr_db']} dB at SNR "
                  + (f"{s:.1f} dB" if s is not None else "> 80 dB (not on the grid)"))
@@ -302,7 +368,8 @@ def noise_model_text() -> str:
 
 
 def checks(doc: dict) -> dict:
-    """What issue 13 asks to hold at 40 dB over 5 seeds, on the medians of ``doc``."""
+    """What issue 13 asks to hold at 40 dB over 5 seeds, on the medians of ``doc`` (and the
+    Wiener image's "never worse", asked at 50 and 60 dB, seed by seed)."""
     m = doc["methods"]
     ours, w = m["ours"], m["ours_wiener"]
     base = ("fsi", "had_gi", "had_pgi")
@@ -321,8 +388,12 @@ def checks(doc: dict) -> dict:
             r["ours_smoothed_motion"]["psnr_db"] >= r["methods"]["ours"]["psnr_db"]
             for r in doc["per_seed"]),
         "had_gi_ge_100x_slower_than_ours": m["had_gi"]["time_s"] >= 100.0 * ours["time_s"],
+        # item 1's "never worse" (asked at 50 and 60 dB): full-frame PSNR, seed by seed
+        "ours_wiener_not_worse_every_seed": all(
+            r["methods"]["ours_wiener"]["psnr_db"] >= r["methods"]["ours"]["psnr_db"]
+            for r in doc["per_seed"]),
     }
 
 
 __all__ = ["METHODS", "PAPER", "TRACK_PATTERNS", "ExperimentConfig", "acquire_all", "checks",
-           "evaluate", "run_seeds", "snr_for_psnr"]
+           "evaluate", "raw_tracking_study", "run_seeds", "snr_for_psnr"]

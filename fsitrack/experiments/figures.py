@@ -165,3 +165,42 @@ def experiment_panel(path: Path, truth: np.ndarray, images: dict, edges: np.ndar
     fig.savefig(path)
     plt.close(fig)
     return path
+
+
+def tracking_noise_figure(path: Path, study: dict, fsi_psnr_db: float, paper_rmse_px: float) -> Path:
+    """Raw (Eq. 4-5) tracking RMSE against the first frame's offset over many noise draws
+    (:func:`fsitrack.experiments.experiment.raw_tracking_study`), and the plain image's PSNR
+    against the same offset."""
+    plt = _plt()
+    rows = study["rows"]
+    o = np.array([r["offset_px"] for r in rows])
+    rmse = np.array([r["rmse_px"] for r in rows])
+    psnr = np.array([r["ours_psnr_db"] for r in rows])
+    s = study["spread_px"]
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4.4), dpi=100)
+    grid = np.linspace(0, max(o.max(), study["offset_limit_px"]) * 1.05, 100)
+    ax[0].plot(o, rmse, "o", ms=4, label=f"{study['seeds']} noise seeds")
+    ax[0].plot(grid, np.sqrt(s**2 + grid**2), "k-", lw=1,
+               label=f"sqrt(spread^2 + offset^2), spread {s:.3f} px (CRB {study['crb_spread_px']:.3f})")
+    ax[0].axhline(paper_rmse_px, color="C3", ls="--", label=f"paper {paper_rmse_px} px")
+    ax[0].axvline(study["offset_limit_px"], color="C3", ls=":", lw=1)
+    ax[0].set_xlabel("first-frame offset |o| (px)")
+    ax[0].set_ylabel("raw tracking RMSE (px)")
+    ax[0].legend(fontsize=7)
+    ax[1].hist(rmse, bins=15, color="C0")
+    ax[1].axvline(paper_rmse_px, color="C3", ls="--")
+    ax[1].set_xlabel("raw tracking RMSE (px)")
+    ax[1].set_ylabel("seeds")
+    ax[1].set_title(f"{100 * study['fraction_rmse_at_or_below_paper']:.0f} % of seeds <= "
+                    f"{paper_rmse_px} px", fontsize=9)
+    ax[2].plot(o, psnr, "o", ms=4)
+    ax[2].axhline(fsi_psnr_db + 5.0, color="C3", ls="--", label="FSI + 5 dB (median FSI)")
+    ax[2].set_xlabel("first-frame offset |o| (px)")
+    ax[2].set_ylabel("ours (plain iFFT, raw) PSNR dB")
+    ax[2].legend(fontsize=7)
+    fig.suptitle(f"Raw tracking at {study['snr_db']:g} dB: the first frame's noise shifts the whole "
+                 "trajectory and the image (Eq. 4)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
