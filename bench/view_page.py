@@ -45,15 +45,15 @@ def main(argv=None) -> int:
 
     from fsitrack.cli.demo import DEMO_RUN
     from fsitrack.config import load_config
-    from fsitrack.sim.bench import Bench
 
     tmp = Path(tempfile.mkdtemp(prefix="fsitrack-view-page-"))
     cfg = sim_config(tmp)
     conf = load_config(cfg)
-    # the demo's monitor run with the stage at a third of its speed: about 1 s in view at 20 kHz
-    full = abs(Bench.from_config(conf.to_bench_dict()).full_entry_volts())
-    monitor = dict(DEMO_RUN, frames=2000, threshold={"value": 0.98 * full, "unit": "V", "consecutive": 20},
-                   stage=dict(DEMO_RUN["stage"], speed_mm_s=60.0))
+    # the demo's monitor run ([run_defaults.monitor]) with the stage at a third of its speed:
+    # about 1 s in view at 20 kHz
+    stage = conf.run_defaults.request_base("monitor")["stage"]
+    monitor = dict(DEMO_RUN, frames=2000, threshold={"value": 0.98, "unit": "full", "consecutive": 20},
+                   stage=dict(stage, speed_mm_s=60.0))
     track = {"mode": "track", "frames": 2000,
              "stage": {"kind": "single_pass", "start_mm": 0.0, "end_mm": 30.0, "speed_mm_s": 30.0}}
     d = DaemonProcess(cfg)

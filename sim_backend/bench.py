@@ -382,6 +382,15 @@ class Bench:
         h, w = sc.obj.shape
         return self.photodiode.alpha_v * float(sc.obj.sum() - (sc.background[:h, :w] * sc.mask).sum())
 
+    def view_mm(self) -> float:
+        """The stage position (mm) that puts the object in the middle of the FOV, wholly in view
+        when it is smaller than the FOV: where ``fsitrack level`` measures the full entry."""
+        h, w = self.scene.obj.shape
+        m = self.mapping
+        target = np.array([(self.optics.M - w) / 2.0, (self.optics.N - h) / 2.0])
+        along = float(np.dot(target - np.asarray(m.offset_px), np.asarray(m.direction)))
+        return along * m.mm_per_px
+
     def scene_truth(self, x0: float, y0: float, origin: tuple[int, int],
                     shape: tuple[int, int]) -> np.ndarray:
         """The background-subtracted scene with the object's top-left at ``(x0, y0)`` px, cut to an

@@ -13,9 +13,10 @@ lock is released.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from dataclasses import fields as dataclass_fields
 from typing import Any
@@ -87,13 +88,24 @@ class RunManager:
         ``broadcast(event: dict)`` for subscribers (state changes, progress).
     snapshot_period_s : float
         Live snapshot period (>= 10 Hz by default).
+    full_entry : callable, optional
+        ``full_entry() -> volts | None``: the full-entry signal a ``full`` threshold is a fraction
+        of (the stored ``fsitrack level`` record, or the simulated bench's own figure).
+
+    The rig has one lease (:meth:`rig_lease`): a run holds it from its start to its close, and
+    anything else that opens the devices (``level``, the probe) takes it or is refused, so
+    nothing ever opens a device a run holds.
     """
 
     def __init__(self, open_rig: Callable[[], Any], store: Any, geometry: tuple[int, int, int],
                  cache_dir=None, broadcast: Callable[[dict], None] | None = None,
                  snapshot_period_s: float = 0.1, config_snapshot: dict | None = None,
-                 prepare_timeout_s: float = 120.0) -> None:
+                 prepare_timeout_s: float = 120.0,
+                 full_entry: Callable[[], float | None] | None = None) -> None:
         self.open_rig = open_rig
+        self.full_entry = full_entry or (lambda: None)
+        self._lease = threading.Lock()  # the rig's one lease: a run, or a level measurement
+        self.lease_holder: str | None = None
         self.store = store
         self.geometry = geometry
         self.cache_dir = cache_dir
@@ -153,7 +165,9 @@ class RunManager:
                 raise RunInProgress(f"a run is in progress ({self.run_id}, {self._state.value}); "
                                     f"stop it first", run_id=self.run_id)
             params = self.plan_params(request)
+            self._full_entry_known(request)
             self._storage_can_start(request, params)
+            self._take_lease("a run")
             self.stop_event.clear()
             self._abort.clear()
             self._created.clear()
@@ -162,12 +176,55 @@ class RunManager:
             self.last_result = None
             self._thread = threading.Thread(target=self._run, args=(request, params),
                                             name="fsitrack-run", daemon=True)
-            self._thread.start()
+            try:
+                self._thread.start()
+            except BaseException:
+                self._give_lease()
+                raise
         if not self._created.wait(self.prepare_timeout_s):
             raise RunRefused(f"the plan was not ready within {self.prepare_timeout_s} s")
         if self._start_error is not None:
             raise self._start_error
         return self.run_id
+
+    # ------------------------------------------------------------------ the rig's lease
+    def _take_lease(self, holder: str) -> None:
+        if not self._lease.acquire(blocking=False):
+            what = self.lease_holder or "something"
+            run = f" ({self.run_id}, {self._state.value})" if what == "a run" and self.run_id else ""
+            raise RunInProgress(f"the rig is in use by {what}{run}: try again when it has ended",
+                                run_id=self.run_id if what == "a run" else None)
+        self.lease_holder = holder
+
+    def _give_lease(self) -> None:
+        self.lease_holder = None
+        self._lease.release()
+
+    @contextlib.contextmanager
+    def rig_lease(self, holder: str) -> Iterator[None]:
+        """Hold the rig's one lease for ``holder`` (e.g. "a level measurement") while the block
+        runs: a run's start is refused meanwhile, and this is refused while a run (or anything
+        else) holds it.
+
+        Raises
+        ------
+        RunInProgress
+            The lease is held; the message names by what."""
+        with self._lock:
+            self._take_lease(holder)
+        try:
+            yield
+        finally:
+            self._give_lease()
+
+    def _full_entry_known(self, req: RunRequest) -> None:
+        """A ``full`` threshold needs the full-entry level: refused before anything is built."""
+        if Mode(req.mode) == Mode.MONITOR and req.threshold.unit == "full" and self.full_entry() is None:
+            raise RunRequestError(
+                f"bad run parameters: threshold.unit: {req.threshold.text()} is a fraction of the "
+                f"full-entry signal, and none is known: measure it with `fsitrack level --in-view-mm MM` "
+                f"(a stage position with the object wholly in view), or give volts or sigma",
+                field="threshold.unit")
 
     def plan_params(self, req: RunRequest):
         """The plan a request needs on this rig's geometry (validates the request against it)."""
@@ -176,7 +233,7 @@ class RunManager:
         M, N, u = self.geometry
         try:
             return PlanParams(M=M, N=N, frames=req.frames, steps=req.steps, sampling=req.sampling,
-                              upsample=u, binarize=req.binarize, tracking=Mode(req.mode) != Mode.FSI)
+                              upsample=u, binarize=req.binarize, tracking=req.tracks)
         except ValueError as e:
             raise RunRequestError(f"bad run parameters: {e}") from e
 
@@ -279,6 +336,7 @@ class RunManager:
             self._start_error = (RunRequestError(reason) if isinstance(e, BadInput) else RunRefused(reason))
             self._start_error.__cause__ = e
             self.to(State.ERROR, reason=reason)
+            self._give_lease()
             self.to(State.IDLE)
             self._created.set()
             return
@@ -313,6 +371,7 @@ class RunManager:
             if self._state not in (State.FINISHING, State.ERROR):
                 # a transition that itself failed: the table's way back to idle is from error
                 self.to(State.ERROR, reason=f"closing from {self._state.value}")
+            self._give_lease()  # the devices are closed: the rig is free before the state says idle
             self.to(State.IDLE, None, status=status.value)
             self.broadcast({"kind": "run_closed", **self.last_result})
 

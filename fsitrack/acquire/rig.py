@@ -134,6 +134,23 @@ class OpenRig:
     #: {"mode": "internal", "sample_rate_hz", "settle_samples", "exposure_samples"}, and
     #: "monitor_sample_rate_hz" for the armed state
     timing: dict | None = None
+    #: a stage position (mm) with the object wholly in view, when the rig knows one (the
+    #: simulated bench does); ``fsitrack level`` measures the full-entry signal there
+    view_mm: float | None = None
+
+    def load_const(self, const_byte: int) -> None:
+        """Free the DMD's sequences and put sequence ``"const"`` on it: one picture, the window's
+        mirrors all ``const_byte`` (0xFF on, 0x00 off), shown at the configured rate."""
+        from fsitrack.packing import place
+
+        u = self.upsample
+        shape = (1, self.N * u, -(-self.M * u // 8))
+        const = place(np.full(shape, const_byte, np.uint8), self.x0, self.y0)
+        self.dmd.stop()
+        for name in list(getattr(self.dmd, "sequences", {})):
+            self.dmd.free(name)
+        self.dmd.load("const", const, self.y0)
+        self.dmd.set_timing(1.0 / self.rate_hz)
 
     def load_plan(self, plan, const_byte: int, progress=None) -> tuple[int, int]:
         """Put the run's pictures on the DMD and set the picture time; ``(U, L)``.
@@ -147,13 +164,8 @@ class OpenRig:
         from fsitrack.packing import place
 
         rows = place(plan.patterns, self.x0, self.y0)
-        const = place(np.full((1, *plan.patterns.shape[1:]), const_byte, np.uint8), self.x0, self.y0)
         U, L = rows.shape[0], int(plan.sequence.size)
-        self.dmd.stop()
-        for name in list(getattr(self.dmd, "sequences", {})):
-            self.dmd.free(name)
-        self.dmd.load("const", const, self.y0)
-        self.dmd.set_timing(1.0 / self.rate_hz)  # a rate the module cannot show: refused before the plan
+        self.load_const(const_byte)  # sets the timing: a rate the module cannot show is refused here
         per = plan.params.patterns_per_frame
         try:
             self.dmd.plan_placement(U, L)

@@ -44,11 +44,21 @@ def sim_rig_factory(bench_config: dict, rate_hz: float = 20_000.0, serial: str =
                 rig.stage.home()
                 yield OpenRig(rig.dmd, rig.daq, rig.stage, bench.clock, o.M, o.N, o.upsample,
                               o.dmd_x0, o.dmd_y0, rate_hz, mapping=bench.mapping.fov_px, bench=bench,
-                              timing=timing)
+                              timing=timing, view_mm=bench.view_mm())
         finally:
             bench.release()  # its slot caches now, not when the cyclic GC gets to the bench
 
     return open_rig
+
+
+def bench_full_entry_volts(cfg: ServiceConfig) -> float | None:
+    """The simulated bench's own full-entry signal (:meth:`fsitrack.sim.bench.Bench.full_entry_volts`)
+    when every device is simulated, else ``None`` (a real rig's is measured by ``fsitrack level``)."""
+    if not all_simulated(cfg):
+        return None
+    from fsitrack.sim.bench import Bench
+
+    return float(Bench.from_config(cfg.to_bench_dict()).full_entry_volts())
 
 
 def all_simulated(cfg: ServiceConfig) -> bool:

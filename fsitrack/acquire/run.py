@@ -331,6 +331,7 @@ class Run:
         cal: list[np.ndarray] = []
         n_cal = int(0.02 * rate)
         level = noise = thr = None
+        peak = 0.0  # the largest |signal - background| seen while armed (the timeout says it)
         run = 0
         max_samples = int(req.arm_timeout_s * rate)  # device time, so the fast bench agrees
         recent: collections.deque[np.ndarray] = collections.deque()  # the trace's samples, block by block
@@ -350,9 +351,14 @@ class Run:
                         if sum(c.size for c in cal) >= n_cal:
                             allv = np.concatenate(cal)
                             level, noise = float(allv.mean()), float(allv.std())
-                            thr = req.threshold.volts(noise)
+                            try:
+                                thr = req.threshold.volts(noise, self.m.full_entry())
+                            except ValueError as e:
+                                raise MeasurementError(str(e), device="daq") from None
                         continue
-                    over = np.abs(v - level) > thr
+                    dev = np.abs(v - level)
+                    peak = max(peak, float(dev.max())) if dev.size else peak
+                    over = dev > thr
                     # consecutive samples over the threshold, carried across blocks
                     idx = None
                     for i, o in enumerate(over):
@@ -367,7 +373,7 @@ class Run:
                                 "threshold_v": thr, "sample_index": int(block.first_index + idx),
                                 "trace_v": np.round(trace, 7).tolist(), "trace_rate_hz": rate}
                     if block.first_index + v.size > max_samples:
-                        raise TimeoutError(f"no object within arm_timeout_s = {req.arm_timeout_s} s")
+                        raise TimeoutError(arm_timeout_message(req, level, noise, peak, thr))
         finally:
             rig.stop_acquisition(acq)
         raise MeasurementError("monitor stream ended before the object entered", device="daq")
@@ -561,6 +567,21 @@ class Run:
         keep = ("frames_reconstructed", "image_origin_px", "initial_position_px", "tracking_rmse_px",
                 "tracking_rmse_smoothed_px", "truth_initial_px")
         return {k: doc[k] for k in keep if k in doc}
+
+
+def arm_timeout_message(req: RunRequest, level: float | None, noise: float | None, peak: float,
+                        thr: float | None) -> str:
+    """Why an armed run gave up: the level it saw against the threshold, and what to do."""
+    head = f"no object within arm_timeout_s = {req.arm_timeout_s:g} s"
+    if level is None or noise is None or thr is None:
+        return head
+    ratio = peak / max(noise, 1e-12)
+    return (f"{head}: the background-subtracted signal reached at most {peak:.4g} V (background "
+            f"{level:.4g} V, noise sigma {noise:.3g} V, so {ratio:.1f} sigma), under the threshold "
+            f"{thr:.4g} V ({req.threshold.text()}, {req.threshold.consecutive} samples in a row); "
+            f"`fsitrack level` shows the levels with the object in view and suggests thresholds"
+            + ("; the object may already stand in view when armed (the background then holds it)"
+               if ratio < 3 else ""))
 
 
 def _log_retries(rig: OpenRig, writer) -> None:

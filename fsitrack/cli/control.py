@@ -52,11 +52,14 @@ def parse_threshold(text: str | None) -> dict | None:
     try:
         if t.endswith("sigma"):
             return {"value": float(t[:-5]), "unit": "sigma"}
+        if t.endswith("full"):
+            return {"value": float(t[:-4]), "unit": "full"}
         if t.endswith("V"):
             return {"value": float(t[:-1]), "unit": "V"}
     except ValueError:
         pass
-    raise ValueError(f"--threshold {text!r}: give volts like 0.8V or noise multiples like 5sigma")
+    raise ValueError(f"--threshold {text!r}: give volts like 0.2V, noise multiples like 5sigma or a "
+                     f"fraction of the full-entry signal like 0.98full (`fsitrack level` shows them)")
 
 
 def parse_stage(text: str | None) -> dict | None:
@@ -160,6 +163,42 @@ def cmd_watch(a) -> int:
     return EXIT_OK if closed_ok(closed) else EXIT_FAILED
 
 
+def level_text(r: dict) -> str:
+    """``fsitrack level``'s answer as sentences."""
+    mv = 1e3
+    where = f" (stage at {r['background_mm']:.2f} mm)" if r.get("background_mm") is not None else ""
+    lines = [f"photodiode with every mirror of the window on (the armed pattern), "
+             f"{r['samples']} samples at {r['sample_rate_hz'] / 1e3:g} kS/s:",
+             f"  background  {r['background_v']:.4f} V{where}, noise sigma {r['noise_v'] * mv:.3f} mV"]
+    if r.get("full_entry_v") is not None:
+        lines.append(f"  in view     {r['in_view_v']:.4f} V (stage at {r['in_view_mm']:.2f} mm): full entry "
+                     f"{r['full_entry_v']:+.4f} V = {r['in_view_sigma']:.0f} sigma")
+    else:
+        lines.append("  in view     not measured: give --in-view-mm MM, a stage position with the object "
+                     "wholly in view")
+        if r.get("full_entry_used_v") is not None:
+            lines.append(f"  full entry  {r['full_entry_used_v']:+.4f} V ({r.get('full_entry_source')})")
+    sug = r["suggested"]
+    lines.append("suggested thresholds (fsitrack start --mode monitor --threshold ...):")
+    if sug.get("full"):
+        f = sug["full"]
+        lines.append(f"  {f['threshold']:<9} {f['volts']:.4f} V: fires {f['fires']}")
+    s = sug["sigma"]
+    frac = f" = {100 * s['fraction_of_full']:.2f} % of full entry" if "fraction_of_full" in s else ""
+    lines.append(f"  {s['threshold']:<9} {s['volts']:.4f} V{frac}: fires {s['fires']}")
+    return "\n".join(lines)
+
+
+def cmd_level(a) -> int:
+    """The live photodiode level with the constant pattern, through the daemon (its rig lease)."""
+    params = {k: getattr(a, k) for k in ("in_view_mm", "background_mm", "seconds")
+              if getattr(a, k) is not None}
+    with client(a, timeout=120.0) as c:
+        r = c.call("level", **params)
+    out(a, r, level_text(r))
+    return EXIT_OK
+
+
 def cmd_sim_fault(a) -> int:
     """Arm a device fault for the next run on a simulated daemon (or list what can be armed)."""
     if a.name is not None and a.phase is None:
@@ -198,7 +237,9 @@ def add_parsers(sub) -> None:
     sp.add_argument("--frames", type=int)
     sp.add_argument("--steps", type=int, choices=(3, 4))
     sp.add_argument("--sampling", choices=("sequential", "interval"))
-    sp.add_argument("--threshold", help="entry threshold: volts (0.8V) or noise multiples (5sigma)")
+    sp.add_argument("--threshold", help="entry threshold: volts (0.2V), noise multiples (5sigma) or a "
+                                        "fraction of the full-entry signal (0.98full: the object wholly "
+                                        "in view); see `fsitrack level`")
     sp.add_argument("--stage", help="stage program kind:start_mm:end_mm:speed_mm_s[:legs] or none")
     sp.add_argument("--sample")
     sp.add_argument("--operator")
@@ -218,6 +259,17 @@ def add_parsers(sub) -> None:
     sp = sub.add_parser("watch", help="live progress of the run; exits when it ends")
     add_daemon_options(sp)
     sp.set_defaults(func=cmd_watch)
+
+    sp = sub.add_parser("level", help="the photodiode level with the armed pattern: background, noise, "
+                                      "the object in view; suggested thresholds")
+    add_daemon_options(sp)
+    sp.add_argument("--in-view-mm", type=float, default=None,
+                    help="a stage position with the object wholly in view (default: where the rig knows "
+                         "one; the simulated bench does)")
+    sp.add_argument("--background-mm", type=float, default=None,
+                    help="a stage position with the object out of view (default: where the stage is)")
+    sp.add_argument("--seconds", type=float, default=None, help="seconds averaged at each position (0.1)")
+    sp.set_defaults(func=cmd_level)
 
     from fsitrack.sim.faults import PHASES  # a table of names: cheap to import
 

@@ -18,16 +18,13 @@ from pathlib import Path
 
 from fsitrack.cli.common import EXIT_FAILED, EXIT_OK, follow, say
 
-#: The demo's run: the paper's second experiment in miniature (3-step, interval sampling,
-#: the stage at 20 cm/s through the FOV).  The threshold is 98 % of the full-entry signal
-#: (:meth:`fsitrack.sim.bench.Bench.full_entry_volts`), so the run starts once the object
-#: is wholly in view, and ends once it starts to leave: its signal under 95 % of full view.
-DEMO_RUN = {"mode": "monitor", "frames": 1200, "steps": 3, "sampling": "interval",
-            "exit_below_threshold": True, "exit_fraction": 0.95, "exit_frames": 5,
-            "stage": {"kind": "single_pass", "start_mm": 0.0, "end_mm": 90.0, "speed_mm_s": 200.0},
+#: The demo's run: the paper's second experiment in miniature, as the shipped configuration's
+#: ``[run_defaults.monitor]`` writes it down (configs/sim.toml: 3-step, interval sampling, the
+#: stage at 20 cm/s through the FOV, the entry at ``0.98full``, so the run starts once the
+#: object is wholly in view, and ends once it starts to leave: its signal under 95 % of that).
+DEMO_RUN = {"mode": "monitor",
             "metadata": {"sample": "cameraman (scikit-image)", "operator": "fsitrack demo",
                          "notes": "monitor run on the simulated bench"}}
-DEMO_THRESHOLD_FRACTION = 0.98
 
 
 def run_demo(a) -> int:
@@ -75,8 +72,6 @@ def run_demo(a) -> int:
             input("open it, then press Enter to start the run ")
     try:
         params = dict(DEMO_RUN)
-        params["threshold"] = {"value": DEMO_THRESHOLD_FRACTION * abs(bench.full_entry_volts()), "unit": "V",
-                               "consecutive": 20}
         with Client(sock, timeout=None) as c:
             status = c.call("status")
             bad = [k for k, d in status["devices"].items() if not d.get("ok")]

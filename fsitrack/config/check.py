@@ -129,6 +129,17 @@ def _findings(cfg: ServiceConfig) -> list[tuple[tuple[str | int, ...], str]]:
                     f"{cfg.optics.M}x{cfg.optics.N} FOV, which interval sampling assumes",
                 )
             )
+        mon = rd.monitor.stage if rd.monitor is not None and rd.monitor.stage is not None else rd.stage
+        at = ("run_defaults", "monitor", "stage") if mon is not rd.stage else ("run_defaults", "stage")
+        if (rd.mode == "monitor" or rd.monitor is not None) and mon.kind != "none":
+            d, off = b.stage_mapping.direction, b.stage_mapping.offset_px
+            scale = b.stage_mapping.mm_per_px or cfg.optics.mm_per_px
+            x0 = off[0] + d[0] * mon.start_mm / scale
+            y0 = off[1] + d[1] * mon.start_mm / scale
+            if x0 + size > 0 and x0 < cfg.optics.M and y0 + size > 0 and y0 < cfg.optics.N:
+                out.append(((*at, "start_mm"),
+                            f"{mon.start_mm:g} mm puts the object in view already: a monitor run sees "
+                            f"no entry and fails after its arm timeout; start it out of view"))
         prog = rd.stage
         if prog.kind != "none":
             d, off = b.stage_mapping.direction, b.stage_mapping.offset_px

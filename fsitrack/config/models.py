@@ -574,6 +574,51 @@ class StageProgramConfig(_Model):
         }
 
 
+def _stage_request(sp: StageProgramConfig) -> dict[str, Any]:
+    return ({"kind": sp.kind, "start_mm": sp.start_mm, "end_mm": sp.end_mm,
+             "speed_mm_s": sp.speed_mm_s, "legs": sp.legs or 1}
+            if sp.kind != "none" else {"kind": "none"})
+
+
+class MonitorDefaults(_Model):
+    """``[run_defaults.monitor]``: what a ``monitor`` run uses unless its request names it (over
+    ``[run_defaults]``), so ``fsitrack start --mode monitor`` runs a recipe that works: the
+    object carried through the FOV from out of view, the entry when it is whole in view."""
+
+    frames: PosInt | None = None
+    steps: Literal[3, 4] | None = None
+    sampling: str | None = None
+    threshold: Threshold | None = None
+    exit_leave_fov: bool | None = None
+    exit_below_threshold: bool | None = None
+    exit_fraction: Annotated[float, Field(gt=0, le=1)] | None = None
+    exit_frames: PosInt | None = None
+    arm_timeout_s: PosFloat | None = None
+    timeout_s: PosFloat | None = None
+    stage: StageProgramConfig | None = None
+
+    @field_validator("sampling")
+    @classmethod
+    def _sampling(cls, v: str | None) -> str | None:
+        from fsitrack import sampling
+
+        if v is not None and v not in sampling.STRATEGIES:
+            raise _fail(f"{v!r} is not one of {', '.join(sampling.STRATEGIES)}")
+        return v
+
+    def request_fields(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for k in ("frames", "steps", "sampling", "exit_leave_fov", "exit_below_threshold", "exit_fraction",
+                  "exit_frames", "arm_timeout_s", "timeout_s"):
+            if getattr(self, k) is not None:
+                out[k] = getattr(self, k)
+        if self.threshold is not None:
+            out["threshold"] = self.threshold.model_dump()
+        if self.stage is not None:
+            out["stage"] = _stage_request(self.stage)
+        return out
+
+
 class RunDefaults(_Model):
     """``fsi``: static imaging, no tracking patterns; ``track``: the paper's tracking + imaging
     from the first pattern; ``monitor``: wait for the threshold entry, then track."""
@@ -591,20 +636,23 @@ class RunDefaults(_Model):
     exit_below_threshold: bool = False
     timeout_s: PosFloat = 60.0
     stage: StageProgramConfig = Field(default_factory=StageProgramConfig)
+    #: ``[run_defaults.monitor]``: a monitor run's own defaults over these
+    monitor: MonitorDefaults | None = None
 
-    def request_base(self) -> dict[str, Any]:
+    def request_base(self, mode: str | None = None) -> dict[str, Any]:
         """These defaults as :class:`~fsitrack.config.request.RunRequest` fields: what
-        ``run.start``'s parameters are merged over (:meth:`RunRequest.merged`)."""
-        sp = self.stage
-        return {
+        ``run.start``'s parameters are merged over (:meth:`RunRequest.merged`); for a run of
+        ``mode`` ``monitor`` (default: this section's mode) ``[run_defaults.monitor]`` over them."""
+        base = {
             "mode": self.mode, "frames": self.frames, "steps": self.steps, "sampling": self.sampling,
             "binarize": self.binarize, "exit_leave_fov": self.exit_leave_fov,
             "exit_below_threshold": self.exit_below_threshold, "timeout_s": self.timeout_s,
             "threshold": self.threshold.model_dump() if self.threshold is not None else {},
-            "stage": ({"kind": sp.kind, "start_mm": sp.start_mm, "end_mm": sp.end_mm,
-                       "speed_mm_s": sp.speed_mm_s, "legs": sp.legs or 1}
-                      if sp.kind != "none" else {"kind": "none"}),
+            "stage": _stage_request(self.stage),
         }
+        if (mode or self.mode) == "monitor" and self.monitor is not None:
+            base.update(self.monitor.request_fields())
+        return base
 
     @field_validator("sampling")
     @classmethod
@@ -627,7 +675,8 @@ class RunDefaults(_Model):
     @model_validator(mode="after")
     def _threshold(self) -> RunDefaults:
         problems = []
-        if self.mode == "monitor" and self.threshold is None:
+        if self.mode == "monitor" and self.threshold is None and (self.monitor is None or
+                                                                  self.monitor.threshold is None):
             problems.append(
                 (("threshold",), "required in monitor mode (it decides when the object entered)", None)
             )

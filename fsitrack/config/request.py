@@ -27,19 +27,51 @@ class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, validate_assignment=True)
 
 
+#: Units of an entry threshold: volts, multiples of the armed noise, or a fraction of the
+#: full-entry signal (the background-subtracted level with the object wholly in view).
+THRESHOLD_UNITS = ("V", "sigma", "full")
+
+
 class Threshold(_Model):
-    """The monitor's entry threshold on the background-subtracted signal."""
+    """The monitor's entry threshold on the background-subtracted signal.
+
+    ``unit``: ``V`` volts; ``sigma`` multiples of the noise measured when armed (``5sigma``
+    fires on the first sliver of the object); ``full`` a fraction of the full-entry signal
+    (``0.98full`` fires once the object is wholly in the field of view, as in the paper; the
+    level comes from ``fsitrack level`` or, on the simulated bench, from the bench)."""
 
     value: float = Field(5.0, gt=0)
-    unit: Literal["V", "sigma"] = "sigma"
+    unit: Literal["V", "sigma", "full"] = "sigma"
     #: samples in a row over the threshold that count as an entry
     consecutive: int = Field(20, ge=1)
 
-    def volts(self, noise_v: float) -> float:
-        """The threshold in volts for a measured noise (``sigma``: ``value`` noise multiples)."""
+    @model_validator(mode="after")
+    def _fraction(self) -> Threshold:
+        if self.unit == "full" and self.value > 1.0:
+            raise ValueError(f"threshold.value {self.value:g} full is over the full-entry signal: a "
+                             f"fraction of full entry is at most 1 (e.g. 0.98full)")
+        return self
+
+    def volts(self, noise_v: float, full_entry_v: float | None = None) -> float:
+        """The threshold in volts for a measured noise (``sigma``: ``value`` noise multiples) and
+        full-entry signal (``full``: ``value`` times its magnitude).
+
+        Raises
+        ------
+        ValueError
+            ``unit`` is ``full`` and no full-entry level is known."""
         if self.unit == "V":
             return float(self.value)
+        if self.unit == "full":
+            if full_entry_v is None:
+                raise ValueError("threshold.unit 'full' needs the full-entry level: measure it with "
+                                 "`fsitrack level` (the object in view)")
+            return float(self.value) * abs(float(full_entry_v))
         return float(self.value) * max(noise_v, 1e-12)
+
+    def text(self) -> str:
+        """As the command line writes it (``0.98full``, ``5sigma``, ``0.2V``)."""
+        return f"{self.value:g}{self.unit}"
 
 
 class StageProgram(_Model):
@@ -65,6 +97,10 @@ class RunRequest(_Model):
     """What ``run.start`` asks for (every field has the configuration's default)."""
 
     mode: Literal["fsi", "track", "monitor"] = "track"
+    #: the tracking patterns in each frame: ``None`` (default) for every mode but ``fsi``; a
+    #: ``monitor`` run with ``tracking = false`` images by plain FSI after the threshold entry
+    #: (the paper's Fig. 6b baseline: the same trigger, background and exit, no motion correction)
+    tracking: bool | None = None
     frames: int = Field(2000, ge=1)
     steps: Literal[3, 4] = 4
     sampling: Literal["sequential", "interval"] = "sequential"
@@ -84,6 +120,17 @@ class RunRequest(_Model):
     timeout_s: float = Field(120.0, gt=0)
     stage: StageProgram = Field(default_factory=StageProgram)
     metadata: dict[str, str] = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _tracking(self) -> RunRequest:
+        if self.mode == "fsi" and self.tracking:
+            raise ValueError("tracking: an fsi run has no tracking patterns (use mode track or monitor)")
+        return self
+
+    @property
+    def tracks(self) -> bool:
+        """Whether the plan has tracking patterns."""
+        return self.mode != "fsi" if self.tracking is None else bool(self.tracking)
 
     @classmethod
     def merged(cls, base: dict[str, Any], params: dict[str, Any] | None) -> RunRequest:

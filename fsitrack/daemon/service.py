@@ -53,11 +53,17 @@ class Service:
             factory = run_factory = None
             self._rig_error = str(e)
         o = cfg.optics
+        self._bench_full_entry: float | None = None
+        if factory is not None:
+            from fsitrack.acquire.rigs import bench_full_entry_volts
+
+            self._bench_full_entry = bench_full_entry_volts(cfg)
         self.manager = RunManager(
             run_factory if run_factory is not None else _refuse_rig(self._rig_error), self.store,
             (o.M, o.N, o.upsample), cache_dir=cache_dir or self.state_dir / "plans",
             broadcast=self._run_event,
             config_snapshot=jsonable(cfg.model_dump(mode="json")),
+            full_entry=self.full_entry_volts,
         )
         self._factory = factory
         self._probe_lock = threading.Lock()
@@ -77,15 +83,16 @@ class Service:
         self._broadcast(event)
 
     def extra_methods(self) -> dict:
-        return {"sim.fault": self.sim_fault}
+        return {"sim.fault": self.sim_fault, "level": self.level}
 
     def probe(self) -> dict:
         """Open each device once and say what answered (never raises).
 
         While a run holds the rig the devices are not opened a second time (a real DMD, DAQ or
         serial port admits one owner): the last probe's answer is returned, marked ``in_use_by``."""
-        if self.manager.state.value != "idle":
-            run_id = self.manager.run_id
+        if self.manager.state.value != "idle" or self.manager.lease_holder is not None:
+            run_id = self.manager.run_id if self.manager.state.value != "idle" else \
+                self.manager.lease_holder
             return {k: {**v, "in_use_by": run_id} for k, v in self._devices.items()}
         with self._probe_lock:
             kinds = {k: getattr(self.cfg.devices, k).kind for k in ("dmd", "daq", "stage")}
@@ -172,10 +179,70 @@ class Service:
     def devices(self) -> dict:
         return self.probe()
 
+    # --- level -------------------------------------------------------------
+    @property
+    def level_path(self) -> Path:
+        """The newest ``level`` measurement (``<state_dir>/level.json``)."""
+        return self.state_dir / "level.json"
+
+    def full_entry_volts(self) -> float | None:
+        """What a ``full`` threshold is a fraction of: the newest ``level`` measured with the object
+        in view, else the simulated bench's own figure, else ``None``."""
+        import json
+
+        try:
+            doc = json.loads(self.level_path.read_text())
+            v = doc.get("full_entry_v")
+            if isinstance(v, int | float) and v == v and abs(v) > 0:
+                return float(v)
+        except (OSError, ValueError, AttributeError):  # none stored, or damaged: the next source
+            pass
+        return self._bench_full_entry
+
+    def level(self, in_view_mm: float | None = None, background_mm: float | None = None,
+              seconds: float = 0.1) -> dict:
+        """The photodiode level with the constant pattern (``fsitrack level``): background, noise
+        sigma, the level with the object in view (at ``in_view_mm``, or where the rig knows the
+        object is in view) and the thresholds it suggests (:mod:`fsitrack.acquire.level`).
+
+        Takes the devices through the run manager's one rig lease: refused (``RUN_IN_PROGRESS``)
+        while a run holds them.  A measurement with the object in view is stored as
+        ``level.json`` and gives later ``full`` thresholds their scale."""
+        import math
+
+        from fsitrack.acquire.level import measure_level
+        from fsitrack.daemon.rpc import DEVICE_UNAVAILABLE, InvalidParams, RpcError
+        from fsitrack.io.results import write_json
+
+        for name, v in (("in_view_mm", in_view_mm), ("background_mm", background_mm)):
+            if v is not None and not math.isfinite(v):
+                raise InvalidParams(f"level: {name} must be a finite stage position in mm", param=name)
+        if not (0.001 <= seconds <= 10.0):
+            raise InvalidParams(f"level: seconds {seconds:g} must be within 0.001 .. 10", param="seconds")
+        if self._factory is None:
+            raise RpcError(DEVICE_UNAVAILABLE, self._rig_error, {"device": "rig"})
+        try:
+            with self.manager.rig_lease("a level measurement"), self._factory() as rig:
+                doc = measure_level(rig, seconds=seconds, background_mm=background_mm,
+                                    in_view_mm=in_view_mm)
+        except Exception as e:  # a run holding the rig, a device error naming the device
+            err = to_rpc_error(e)
+            if err is None:
+                raise
+            raise err from e
+        doc["full_entry_source"] = "measured" if doc.get("full_entry_v") is not None else None
+        if doc.get("full_entry_v") is not None:
+            write_json(self.level_path, doc)
+        elif self._bench_full_entry is not None:
+            doc["full_entry_source"] = "the simulated bench"
+        doc["full_entry_used_v"] = self.full_entry_volts()
+        return jsonable(doc)
+
     def request_from(self, params: dict) -> RunRequest:
         """Run defaults from the configuration, overridden by ``run.start``'s parameters, validated
         (:meth:`RunRequest.merged`: a bad field is refused naming it, before anything is built)."""
-        return RunRequest.merged(self.cfg.run_defaults.request_base(), params)
+        mode = params.get("mode") if isinstance(params.get("mode"), str) else None
+        return RunRequest.merged(self.cfg.run_defaults.request_base(mode), params)
 
     def run_start(self, params: dict) -> dict:
         from fsitrack.daemon.rpc import DEVICE_UNAVAILABLE, RpcError
