@@ -148,7 +148,9 @@ def requests(bench_cfg: dict, M: int, frames: int = FRAMES) -> dict[str, dict]:
         "stage": {"mode": "track", "frames": frames, "steps": 4, "timeout_s": 120.0,
                   "stage": {"kind": "single_pass", "start_mm": 16.0, "end_mm": 22.0, "speed_mm_s": 20.0,
                             "log_hz": 200.0, "lead_s": 0.05}},
+        # every field named: the shipped config's [run_defaults.monitor] is the demo's 128 x 128 recipe
         "monitor": {"mode": "monitor", "frames": frames, "steps": 3, "arm_timeout_s": 5.0, "timeout_s": 120.0,
+                    "sampling": "sequential", "exit_below_threshold": False, "exit_frames": 20,
                     "threshold": {"value": thr, "unit": "V", "consecutive": 20},
                     "stage": {"kind": "single_pass", "start_mm": 0.0, "end_mm": 40.0 * M / 32,
                               "speed_mm_s": 40.0, "lead_s": 0.0}},

@@ -121,7 +121,10 @@ def monitor_request(conf, index: int) -> dict:
     assert crossing_s < 0.8 * plan_s, (crossing_s, plan_s)
     start, end = (0.0, out_mm) if index % 2 == 0 else (out_mm, 0.0)
     thr = 0.95 * abs(Bench.from_config(b).full_entry_volts())
-    return {"mode": "monitor", "frames": frames, "steps": 4,
+    # every field the soak relies on is named: the shipped config's [run_defaults.monitor] (the
+    # demo's recipe: interval sampling, 1,200 frames, a signal exit at 95 %) is not for 32 x 32
+    return {"mode": "monitor", "frames": frames, "steps": 4, "sampling": "sequential",
+            "exit_below_threshold": False, "exit_frames": 20,
             "threshold": {"value": thr, "unit": "V", "consecutive": 20},
             "stage": {"kind": "single_pass", "start_mm": start, "end_mm": end, "speed_mm_s": SPEED_MM_S},
             "metadata": {"soak_run": str(index)}}

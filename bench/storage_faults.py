@@ -85,7 +85,10 @@ NOBODY = 65534
 
 TRACK = {"mode": "track", "frames": FRAMES, "steps": 4, "stage": {"kind": "none"}}
 #: 'armed': background (2.6 s), then armed until the stage carries the object in (~1.3 s)
-MONITOR = {"mode": "monitor", "frames": FRAMES, "steps": 4, "arm_timeout_s": 30.0,
+#: (every field named: the shipped config's [run_defaults.monitor] is the demo's 128 x 128 recipe)
+MONITOR = {"mode": "monitor", "frames": FRAMES, "steps": 4, "arm_timeout_s": 30.0, "sampling": "sequential",
+           "threshold": {"value": 5.0, "unit": "sigma", "consecutive": 20},
+           "exit_below_threshold": False, "exit_frames": 20,
            "stage": {"kind": "single_pass", "start_mm": 0.0, "end_mm": 40.0, "speed_mm_s": 10.0}}
 #: 'finishing': once warm, the samples are all in within ~50 ms and the stage program keeps the
 #: run acquiring ~1 s more (the row makes one warm-up run first: the first run of a daemon
