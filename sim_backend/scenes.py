@@ -29,7 +29,7 @@ SKIMAGE_IMAGES = (
     "logo", "microaneurysms", "moon", "page", "retina", "rocket", "shepp_logan_phantom", "text",
 )
 #: Objects the bench draws itself (sharp edges, known centroid) rather than loading.
-SYNTHETIC_OBJECTS = ("disk", "square", "letter_f")
+SYNTHETIC_OBJECTS = ("disk", "square", "letter_f", "star")
 OBJECTS = SYNTHETIC_OBJECTS + SKIMAGE_IMAGES
 #: Backgrounds drawn by the bench, then any bundled image.
 DRAWN_BACKGROUNDS = ("dark", "flat", "gradient", "texture")
@@ -76,6 +76,21 @@ def object_image(name: str, size: int, level: float = 1.0) -> tuple[np.ndarray, 
         mask[:, :w] = 1
         mask[:w, :] = 1
         mask[size // 2 - w // 2 : size // 2 - w // 2 + w, : (3 * size) // 4] = 1
+        obj = level * mask
+    elif name == "star":  # the paper's second experiment: a pentagram cut from white paper
+        ang = np.pi / 2 + np.arange(10) * np.pi / 5  # a point up, then every 36 degrees
+        rad = np.where(np.arange(10) % 2 == 0, 0.48 * size, 0.48 * size * 0.382)
+        vx, vy = c + rad * np.cos(ang), c - rad * np.sin(ang)
+        # 4 x 4 supersampled inside-polygon test (even-odd rule): soft, area-true edges
+        sub = (np.arange(4) + 0.5) / 4
+        px = (np.arange(size)[:, None] + sub[None, :]).ravel()
+        X, Y = np.meshgrid(px, px)
+        inside = np.zeros(X.shape, dtype=bool)
+        for i in range(10):
+            x1, y1, x2, y2 = vx[i], vy[i], vx[i - 1], vy[i - 1]
+            crosses = (y1 > Y) != (y2 > Y)
+            inside ^= crosses & (X < (x2 - x1) * (Y - y1) / np.where(y2 == y1, 1e-12, y2 - y1) + x1)
+        mask = inside.reshape(size, 4, size, 4).mean(axis=(1, 3))
         obj = level * mask
     elif name == "camera":  # the cameraman's head and shoulders, as the bench always used
         img = _resized(bundled_image("camera")[40:300, 130:390], (size, size))

@@ -85,3 +85,38 @@ def test_noise_sweep(tmp_path, capsys):
     assert hi["tracking_rmse_px"] < lo["tracking_rmse_px"] and hi["psnr_db"] > lo["psnr_db"]
     assert hi["tracking_rmse_px"] < 0.2
     assert (tmp_path / "noise.png").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_monitor_fig6b_through_the_daemon_path(tmp_path, capsys):
+    """Issue 13 item 8 (paper Fig. 6b), a small version (two of the paper's three speeds): every run
+    a monitor run through the daemon's service on the simulated bench; the report's structure and
+    what must hold: ours beats FSI at every speed, interval beats sequential (an object under half
+    the FOV), PSNR and SSIM on the common window."""
+    rc = cli.main(["simulate", "monitor", "--speeds", "460", "644", "--out", str(tmp_path), "--json",
+                   "--quiet"])
+    assert rc == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["speeds_px_s"] == [460.0, 644.0] and doc["methods"] == ["fsi", "sequential", "interval"]
+    assert doc["patterns_per_frame"] == 9 and doc["threshold"] == "0.98full"
+    assert doc["level"]["full_entry_v"] > 0
+    assert len(doc["rows"]) == 6
+    for r in doc["rows"]:
+        assert r["status"] == "success", r  # entered on the threshold, ended on the exit rule
+        assert "under the threshold" in r["reason"] or "left the FOV" in r["reason"], r
+        for k in ("psnr_db", "ssim", "psnr_own_db", "ssim_own", "frames_reconstructed", "trigger_latency_s",
+                  "x_at_trigger_px", "truth_initial_x_px", "initial_shift_px"):
+            assert r[k] is not None, (k, r)
+        assert r["x_at_trigger_px"] > -doc["object_size_px"] / 2  # not on the first sliver
+    by = {(r["speed_px_s"], r["method"]): r for r in doc["rows"]}
+    for v in (460.0, 644.0):  # the imaging frames the dwell allows: fewer at the higher speed
+        assert by[(v, "interval")]["frames_reconstructed"] == pytest.approx(by[(v, "sequential")]
+                                                                           ["frames_reconstructed"], abs=3)
+    assert by[(644.0, "interval")]["frames_reconstructed"] < by[(460.0, "interval")]["frames_reconstructed"]
+    c = doc["checks"]
+    for v in ("460", "644"):
+        for name in ("sequential_beats_fsi", "interval_beats_fsi", "interval_beats_sequential"):
+            for m in ("psnr", "ssim"):
+                assert c[f"{v}px_s_{name}_{m}"], (v, name, m, c)
+    assert (tmp_path / "monitor.png").stat().st_size > 0 and (tmp_path / "monitor.csv").exists()
+    assert json.loads((tmp_path / "summary.json").read_text())["checks"] == c

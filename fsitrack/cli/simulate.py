@@ -1,4 +1,4 @@
-"""``fsitrack simulate``: the paper's simulations and first experiment (Fig. 2, Fig. 3, Table I)."""
+"""``fsitrack simulate``: the paper's simulations and experiments (Fig. 2, Fig. 3, Table I, Fig. 6b)."""
 
 from __future__ import annotations
 
@@ -16,6 +16,8 @@ def cmd_simulate(a: argparse.Namespace) -> int:
         doc = _sim_locate(a, out, progress)
     elif a.what == "noise":
         doc = _sim_noise(a, out, progress)
+    elif a.what == "monitor":
+        doc = _sim_monitor(a, out, progress)
     else:
         doc = _sim_experiment(a, out, progress)
     if a.json:
@@ -66,6 +68,29 @@ def _sim_noise(a, out: Path, progress: bool) -> dict:
     return doc
 
 
+def _sim_monitor(a, out: Path, progress: bool) -> dict:
+    import time
+
+    from fsitrack.daemon.logs import configure_logging
+    from fsitrack.experiments import figures
+    from fsitrack.experiments import monitor as mon
+    from fsitrack.io.results import write_json
+
+    configure_logging("warning")  # the runs' own journal lines stay out of the report
+    t0 = time.monotonic()
+    speeds = tuple(a.speeds) if a.speeds else mon.SPEEDS_PX_S
+    doc = mon.run(out, speeds=speeds, progress=progress)
+    doc["run_time_s"] = round(time.monotonic() - t0, 1)
+    figures.monitor_panel(out / "monitor.png", doc)
+    doc.pop("_images")
+    figures.write_csv(out / "monitor.csv", doc["rows"])
+    write_json(out / "summary.json", doc)
+    if not a.json:
+        print(mon.report_text(doc))
+        print(f"  {doc['run_time_s']:.0f} s; pictures: {out / 'monitor.png'}  table: {out / 'monitor.csv'}")
+    return doc
+
+
 def _sim_experiment(a, out: Path, progress: bool) -> dict:
     from fsitrack.experiments import experiment as ex
     from fsitrack.experiments import figures
@@ -102,7 +127,7 @@ def _sim_experiment(a, out: Path, progress: bool) -> dict:
 
 def add_parsers(sub) -> None:
     sp = sub.add_parser("simulate", help="reproduce the paper's simulations and experiment")
-    sp.add_argument("what", choices=("locate", "noise", "experiment"))
+    sp.add_argument("what", choices=("locate", "noise", "experiment", "monitor"))
     sp.add_argument("--out", type=Path, default=None)
     sp.add_argument("--json", action="store_true")
     sp.add_argument("--snr", type=float, nargs="+", default=None, help="SNR(s) in dB")
@@ -110,5 +135,7 @@ def add_parsers(sub) -> None:
     sp.add_argument("--seeds", type=int, default=1,
                     help="experiment: noise seeds --seed .. --seed+K-1; medians and per-seed figures")
     sp.add_argument("--trials", type=int, default=10, help="locate: trials per size")
+    sp.add_argument("--speeds", type=float, nargs="+", default=None,
+                    help="monitor: object speeds in px/s (default 276 460 644, the paper's)")
     sp.add_argument("--quiet", action="store_true", help="no progress bars")
     sp.set_defaults(func=cmd_simulate)

@@ -204,3 +204,89 @@ def tracking_noise_figure(path: Path, study: dict, fsi_psnr_db: float, paper_rms
     fig.savefig(path)
     plt.close(fig)
     return path
+
+
+def monitor_panel(path: Path, doc: dict) -> Path:
+    """Paper Fig. 6b: per speed (rows) the truth and the images by FSI, ours sequential and ours
+    interval (columns), each on the common window around the object at its initial position, in FOV
+    pixels, after its affine fit to the truth (one grey scale, reflectance), with a 5 mm scale bar;
+    beneath, the armed photodiode trace up to each trigger with its threshold, and the initial
+    position's shift with speed."""
+    from fsitrack import metrics
+
+    plt = _plt()
+    speeds, methods = doc["speeds_px_s"], doc["methods"]
+    imgs = doc["_images"]
+    rows = {(r["speed_px_s"], r["method"]): r for r in doc["rows"]}
+    label = {"fsi": "FSI", "sequential": "ours, sequential", "interval": "ours, interval"}
+    ncol = len(methods) + 1
+    fig = plt.figure(figsize=(3.3 * ncol, 3.0 * len(speeds) + 3.2), dpi=100, layout="constrained")
+    gs = fig.add_gridspec(len(speeds) + 1, ncol)
+    bar_px = 5.0 / doc["mm_per_px"]
+    for i, v in enumerate(speeds):
+        first = next((imgs[(v, m)] for m in methods if (v, m) in imgs), None)
+        for j, key in enumerate(["truth", *methods]):
+            a = fig.add_subplot(gs[i, j])
+            r = rows.get((v, key), {})
+            if first is None or (key != "truth" and (v, key) not in imgs):
+                a.text(0.5, 0.5, f"no image\n{r.get('reason', '')[:60]}", ha="center", va="center",
+                       fontsize=7, transform=a.transAxes)
+                a.set_axis_off()
+                continue
+            truth = first["truth"]
+            lo, hi = float(truth.min()), float(truth.max())
+            img = truth if key == "truth" else metrics.affine_fit(imgs[(v, key)]["image"],
+                                                                   imgs[(v, key)]["truth"])
+            n = truth.shape[0]
+            im = a.imshow(img, cmap="gray", vmin=lo, vmax=hi, extent=(0, n, n, 0))
+            a.plot([n - 3 - bar_px, n - 3], [n - 3, n - 3], color="w", lw=2.5)
+            a.text(n - 3 - bar_px / 2, n - 5, "5 mm", color="w", ha="center", va="bottom", fontsize=7)
+            if j == ncol - 1:
+                fig.colorbar(im, ax=a, fraction=0.046, pad=0.03, label="reflectance (fitted)")
+            if key == "truth":
+                title = f"{v:g} px/s ({v * doc['mm_per_px'] / 10:.0f} cm/s)\ntruth at the first pattern"
+            else:
+                title = (f"{label[key]}: {r['frames_reconstructed']} frames\n"
+                         f"{r['psnr_db']:.2f} dB / SSIM {r['ssim']:.3f}")
+            a.set_title(title, fontsize=8)
+            a.set_xlabel("x (px, window)", fontsize=7)
+            a.set_ylabel("y (px, window)", fontsize=7)
+            a.tick_params(labelsize=6)
+    a = fig.add_subplot(gs[-1, : ncol - 1])
+    for v in speeds:
+        tr = next((imgs[(v, m)] for m in methods if (v, m) in imgs and imgs[(v, m)]["trace_v"]), None)
+        if tr is None:
+            continue
+        y = np.asarray(tr["trace_v"]) - tr["level_v"]
+        t = (np.arange(y.size) - y.size + 1) / tr["trace_rate_hz"] * 1e3
+        line, = a.plot(t, y, lw=0.8, label=f"{v:g} px/s")
+        a.axhline(tr["threshold_v"], color=line.get_color(), ls="--", lw=0.7)
+    a.set_xlabel("time before the trigger (ms)")
+    a.set_ylabel("signal - background (V)")
+    a.set_title("armed photodiode trace up to each trigger; dashed: 0.98 of the full entry", fontsize=9)
+    a.legend(fontsize=7)
+    a.grid(alpha=0.3)
+    b = fig.add_subplot(gs[-1, ncol - 1])
+    from .monitor import median_shift
+
+    sh = [(r["speed_px_s"], r["initial_shift_px"], r["trigger_latency_s"]) for r in doc["rows"]
+          if r.get("initial_shift_px") is not None and r.get("trigger_latency_s") is not None]
+    if sh:
+        b.plot([v for v, _, _ in sh], [s for _, s, _ in sh], "o", mfc="none", label="each run (stage log)")
+        b.plot([v for v, _, _ in sh], [v * lat for v, _, lat in sh], "x", label="speed x its trigger latency")
+        med = [(v, median_shift(doc["rows"], v)) for v in speeds]
+        b.plot([v for v, m in med if m is not None], [m for _, m in med if m is not None], "-",
+               color="C0", label="median per speed")
+    b.set_xlabel("speed (px/s)")
+    b.set_ylabel("initial position shift (px)")
+    b.set_title("shift of the initial position", fontsize=9)
+    b.legend(fontsize=7)
+    b.grid(alpha=0.3)
+    c = doc["checks"]
+    fig.suptitle(f"Paper Fig. 6b simulated: {doc['object']} ({doc['object_size_px']} px) over "
+                 f"{doc['background']}, {doc['fov_px'][0]}x{doc['fov_px'][1]} FOV, 3-step, entry at "
+                 f"{doc['threshold']}\nimages and PSNR/SSIM on a {doc['window_px']} px window around the "
+                 f"object at its initial position; checks held {c['held']} of {c['total']}", fontsize=10)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
