@@ -174,3 +174,37 @@ def test_start_mode_monitor_works_the_first_time_on_the_shipped_config(tmp_path)
     assert r["status"] == "success", r
     assert r["frames_reconstructed"] > 300, r  # the whole crossing, not 7 frames
     assert r["truth_initial_px"][0] >= -0.5, r  # imaged whole
+
+
+def test_level_over_the_socket_and_its_bad_params(tmp_path):
+    """The RPC as ``fsitrack level`` calls it: registered, its parameters checked by name."""
+    import threading
+
+    from fsitrack.daemon.client import Client
+    from fsitrack.daemon.daemon import Daemon
+    from fsitrack.daemon.rpc import INVALID_PARAMS
+
+    cfg = load_config(small_config(tmp_path))
+    sock = tmp_path / "s.sock"
+    daemon = Daemon({"socket_path": str(sock), "socket_mode": "0600"}, Service(cfg))
+    t = threading.Thread(target=daemon.run, kwargs={"install_signals": False}, daemon=True)
+    t.start()
+    try:
+        assert daemon.ready.wait(60)
+        with Client(sock, timeout=60) as c:
+            r = c.call("level", seconds=0.05)
+            assert r["full_entry_v"] > 0 and r["suggested"]["full"]["threshold"] == "0.98full"
+            for bad, param in (({"seconds": 0.0}, "seconds"), ({"in_view_mm": "far"}, "in_view_mm")):
+                with pytest.raises(RpcError) as e:
+                    c.call("level", **bad)
+                assert e.value.code == INVALID_PARAMS and param in e.value.message, e.value
+    finally:
+        daemon.request_stop("test done")
+        t.join(30)
+
+
+def test_an_fsi_run_cannot_ask_for_tracking_and_a_monitor_run_can_drop_it():
+    with pytest.raises(RunRequestError, match="tracking"):
+        RunRequest.validated({"mode": "fsi", "tracking": True})
+    assert RunRequest(mode="monitor", tracking=False).tracks is False
+    assert RunRequest(mode="monitor").tracks is True and RunRequest(mode="fsi").tracks is False
