@@ -100,7 +100,9 @@ def test_paper_experiment2_matches_the_paper():
     r = cfg.run_defaults
     assert (r.mode, r.steps, r.sampling) == ("monitor", 3, "interval")
     assert r.stage.kind == "single_pass" and r.stage.speed_mm_s == 200.0
-    assert r.threshold is not None and r.threshold.unit == "sigma"
+    # "the moment the recorded light intensity surpassed the predefined threshold, it signified
+    # the complete entry of the object" (a 5 sigma threshold fired on the first sliver)
+    assert r.threshold is not None and (r.threshold.value, r.threshold.unit) == (0.98, "full")
     assert cfg.bench.scene.background != "none"
     assert 2 * cfg.bench.scene.object_size_px < cfg.optics.M
 

@@ -165,15 +165,18 @@ def test_shipped_config_carries_a_monitor_recipe_and_check_warns_of_an_object_in
 
 
 @pytest.mark.slow
-def test_start_mode_monitor_works_the_first_time_on_the_shipped_config(tmp_path):
-    """``fsitrack start --mode monitor`` and nothing else, on configs/sim.toml as shipped."""
-    base = load_config(default_config_path())
+@pytest.mark.parametrize("name", ["sim.toml", "paper-experiment2.toml"])
+def test_start_mode_monitor_works_the_first_time_on_the_shipped_config(tmp_path, name):
+    """``fsitrack start --mode monitor`` and nothing else, on configs/sim.toml as shipped (and on
+    the paper's second experiment's config, whose 5sigma fired on the first sliver, x = -22 px)."""
+    base = load_config(default_config_path().with_name(name))
     svc = Service(base.model_copy(update={"state_dir": tmp_path / "state"}), cache_dir=tmp_path / "plans")
     svc.run_start({"mode": "monitor"})
     r = svc.manager.wait(300)
     assert r["status"] == "success", r
     assert r["frames_reconstructed"] > 300, r  # the whole crossing, not 7 frames
     assert r["truth_initial_px"][0] >= -0.5, r  # imaged whole
+    assert r["tracking_rmse_px"] < 1.0, r
 
 
 def test_level_over_the_socket_and_its_bad_params(tmp_path):
