@@ -366,6 +366,11 @@ class FramePipeline:
             self._final = {"recon": r}
         return self._final["recon"]
 
+    def corrected_spectrum(self, final: bool | None = None) -> np.ndarray:
+        """The phase-corrected spectrum the image is taken from (Eq. 8; the even tile for
+        interval sampling), before any filter; unmeasured coefficients are zero."""
+        return self._spectrum(final).working_spectrum()
+
     def _filtered(self, final: bool | None, filter: str | None) -> tuple[Reconstructor, np.ndarray]:
         filter = self.filter if filter is None else filter
         if filter not in FILTERS:

@@ -36,6 +36,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import structlog
 
+from fsitrack import quality
 from fsitrack.acquire.exit_rule import ExitRule
 from fsitrack.acquire.rig import OpenRig, quietly, show_and_read
 from fsitrack.acquire.states import ExitStatus, Mode, State
@@ -43,7 +44,8 @@ from fsitrack.acquire.truth import stage_truth
 from fsitrack.config.request import RunRequest, StageProgram
 from fsitrack.drivers.errors import DeviceError, DeviceTimeout
 from fsitrack.errors import Cancelled, MeasurementError, PreflightError, QueueFullError, StorageError
-from fsitrack.io.offline import reconstruct
+from fsitrack.io.calibration import image_scale
+from fsitrack.io.offline import reconstruct, run_limits
 from fsitrack.patterns import A0
 from fsitrack.pipeline import FramePipeline, warm_up
 
@@ -98,6 +100,10 @@ class Run:
         self.exit_frame: int | None = None  # a monitor exit: the image uses the frames before it
         self.truth: dict[str, np.ndarray] | None = None
         self.rate_hz = 20_000.0
+        #: the image scale of the pictures and the jump test (:func:`fsitrack.io.calibration.image_scale`)
+        self.scale: dict = image_scale(manager.config_snapshot)
+        #: the simulated bench's scene, for the truth image beside ours (None on a real rig)
+        self.scene_truth: Callable[..., np.ndarray] | None = None
         self.program_error: BaseException | None = None
         self.program_error_t: float | None = None
         #: the longest time one block spent in the acquisition loop (storage + pipeline), seconds:
@@ -232,6 +238,7 @@ class Run:
             raise MeasurementError(f"rig geometry {(rig.M, rig.N, rig.upsample)} is not the configured "
                                    f"{self.m.geometry}")
         self.rate_hz = rig.rate_hz
+        self.scene_truth = getattr(rig.bench, "scene_truth", None)
         self.prepare(rig)
         logger = program = None
         if self.mode == Mode.MONITOR:
@@ -515,11 +522,18 @@ class Run:
             if self.trigger and self.t0 is not None:
                 fields["trigger_latency_s"] = self.t0 - self.trigger["t_cross"]
                 fields["trigger"] = self.trigger
-            fields.update(self.write_results(status))
+            fields["image_scale"] = self.scale
+            fields.update(self.write_results(status, reason))
         except Exception:  # (the writer refusing an event, say): the close below still happens
             log.exception("run.finishing_failed", run_id=self.run_id)
         if self.degraded and status != ExitStatus.FAILED:
             fields["degraded"] = "; ".join(filter(None, [*self.degraded, fields.get("degraded")]))
+        if "verdict" not in fields:  # no results: judged on how it closed alone
+            why = fields.get("results_error") or ("no frame acquired" if not fields.get("frames_acquired")
+                                                  else "the results were not made")
+            fields["quality"] = None
+            fields.update(quality.judge(status.value, reason, None, [fields.get("degraded", "")],
+                                        self.mode.value, no_results=why))
         fields["samples_delivered"] = self.delivered
         if self.m.pipeline is not None:
             fields["acquisition_loop_max_ms"] = round(self.loop_max_s * 1e3, 3)
@@ -535,18 +549,24 @@ class Run:
             fields["close_error"] = f"{type(e).__name__}: {e}"
         return {"run_id": self.run_id, "status": status.value, "reason": reason, **fields}
 
-    def write_results(self, status: ExitStatus) -> dict:
+    def write_results(self, status: ExitStatus, reason: str) -> dict:
         """``results/`` from exactly the samples stored, by the function ``fsitrack reconstruct
-        RUN`` uses; returns the summary fields the stop record repeats."""
+        RUN`` uses, with the run's quality figures and verdict; returns the summary fields the
+        stop record repeats."""
         pipe = self.m.pipeline
         if pipe is None or not pipe.frames_done or (self.exit_frame is not None and self.exit_frame <= 0):
             return {}
         n = self.stored // pipe.per * pipe.per
+        faults = list(self.degraded) if status != ExitStatus.FAILED else []
+        run = {"status": status.value, "reason": reason, "faults": faults, "mode": self.mode.value}
         try:
             doc = reconstruct(self.plan, self.samples[:n], self.writer.write_results, self.background,
                               pattern_rate_hz=self.rate_hz, frames=self.exit_frame, truth=self.truth,
                               summary={"run_id": self.run_id, "results_version": 1,
-                                       "frames_acquired": pipe.frames_done, "exit_frame": self.exit_frame})
+                                       "frames_acquired": pipe.frames_done, "exit_frame": self.exit_frame,
+                                       "image_scale": self.scale},
+                              run=run, limits=run_limits(self.m.config_snapshot, self.scale),
+                              truth_image=self.scene_truth)
         except OSError as e:  # a StorageError too: the raw data is the run, results are rebuilt from it
             err = StorageError.wrap(e, self.writer.path, "writing results")
             note = f"results not written: storage: {err}; rebuild them with `fsitrack reconstruct`"
@@ -558,8 +578,11 @@ class Run:
         except Exception as e:
             self.event("error", f"results not written: {type(e).__name__}: {e}")
             return {"results_error": str(e)}
+        if doc["verdict"] != "success":
+            self.event("warning", "verdict " + doc["verdict"] + ": " + "; ".join(doc["verdict_reasons"]),
+                       verdict=doc["verdict"])
         keep = ("frames_reconstructed", "image_origin_px", "initial_position_px", "tracking_rmse_px",
-                "tracking_rmse_smoothed_px", "truth_initial_px")
+                "tracking_rmse_smoothed_px", "truth_initial_px", "quality", "verdict", "verdict_reasons")
         return {k: doc[k] for k in keep if k in doc}
 
 

@@ -110,6 +110,48 @@ def add_daemon_options(sp, json_flag: bool = True) -> None:
         sp.add_argument("--json", action="store_true")
 
 
+def verdict_sentence(doc: dict) -> str:
+    """``verdict: degraded: reason; reason`` from a stop record, a summary or a ``run_closed``
+    event (:func:`fsitrack.quality.judge` made it); an older run without one says so."""
+    v = doc.get("verdict")
+    if v is None:
+        return "verdict: none recorded (a run from before verdicts, or interrupted)"
+    reasons = doc.get("verdict_reasons") or []
+    return f"verdict: {v}" + (": " + "; ".join(reasons) if reasons else " (the data is good)")
+
+
+def _fmt(v, spec: str) -> str:
+    return "n/a" if v is None else format(v, spec)
+
+
+def quality_lines(q: dict | None) -> list[str]:
+    """The quality figures (:func:`fsitrack.quality.figures`) as lines a person reads: frames,
+    tracking RMSE against the truth, tracking SNR, image SNR, impossible jumps, frames partly
+    outside, PSNR/SSIM against a simulated truth; a figure that is missing gives its reason."""
+    if not q:
+        return ["quality: no figures (no results)"]
+    why = q.get("why_null") or {}
+
+    def fig(key: str, text: str) -> str:
+        return text if q.get(key) is not None else f"n/a ({why.get(key, 'not measured')})"
+
+    snr_min = (q.get("limits") or {}).get("snr_min")
+    lines = [f"frames in the image: {q.get('frames')} of the plan's {q.get('frames_in_plan')}",
+             "tracking RMSE vs stage truth: " + fig(
+                 "tracking_rmse_px", f"{_fmt(q.get('tracking_rmse_px'), '.3f')} px raw, "
+                                     f"{_fmt(q.get('tracking_rmse_smoothed_px'), '.3f')} px smoothed"),
+             "tracking SNR (|F(1,0)|, |F(0,1)| / noise, median): " + fig(
+                 "tracking_snr", f"{_fmt(q.get('tracking_snr'), '.1f')} "
+                                 f"({q.get('low_snr_frames')} frames under {snr_min})"),
+             "image SNR: " + fig("image_snr_db", f"{_fmt(q.get('image_snr_db'), '.1f')} dB"),
+             "impossible jumps: " + fig("impossible_jumps", f"{q.get('impossible_jumps')} frames"),
+             "object partly outside the FOV: " + fig("frames_partly_outside",
+                                                     f"{q.get('frames_partly_outside')} frames")]
+    if q.get("psnr_db") is not None:
+        lines.append(f"image vs the simulated truth: PSNR {q['psnr_db']:.2f} dB, SSIM {q['ssim']:.3f}")
+    return lines
+
+
 def follow(events: Iterator[dict], on_event: Callable[[dict], None] | None = None,
            show: bool = True, total: int | None = None) -> dict | None:
     """Follow a run's events with a progress bar on stderr until it closes; returns its

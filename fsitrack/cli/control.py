@@ -19,7 +19,9 @@ from fsitrack.cli.common import (
     follow,
     out,
     print_json,
+    quality_lines,
     socket_path,
+    verdict_sentence,
     which_config,
 )
 
@@ -103,15 +105,33 @@ def cmd_start(a) -> int:
 
 
 def cmd_stop(a) -> int:
-    with client(a) as c:
+    """Stop (or abort) the run, wait for it to close and print how it closed and its verdict."""
+    with client(a, timeout=None) as c:
+        events = c.subscribe()  # before the request: the run's close cannot be missed
         r = c.call("run.abort" if a.command == "abort" else "run.stop")
-    run_id = r.get("aborting") or r.get("stopping")
-    text = (f"aborting run {run_id}: the devices stop now, every sample acquired so far is kept"
-            if a.command == "abort" else
-            f"stopping run {run_id}: it finishes the frame in hand, stores everything and closes as "
-            f"stopped")
-    out(a, r, text + "; `fsitrack watch` shows how it closed")
+        run_id = r.get("aborting") or r.get("stopping")
+        text = (f"aborting run {run_id}: the devices stop now, every sample acquired so far is kept"
+                if a.command == "abort" else
+                f"stopping run {run_id}: it finishes the frame in hand, stores everything and closes as "
+                f"stopped")
+        if not a.json:
+            print(text, flush=True)
+        closed = next((ev for ev in events if ev.get("kind") == "run_closed"), None)
+    if a.json:
+        print_json({**r, "closed": closed})
+    elif closed is None:
+        print("the daemon closed the connection before the run closed; `fsitrack status` shows it")
+    else:
+        print(closed_text(closed))
     return EXIT_OK
+
+
+def closed_text(closed: dict) -> str:
+    """How a run closed, its verdict sentence and its quality figures (``watch``, ``stop``)."""
+    lines = [f"run {closed['run_id']}: {closed['status']} ({closed['reason']})", verdict_sentence(closed)]
+    if "quality" in closed:
+        lines += [f"  {line}" for line in quality_lines(closed.get("quality"))]
+    return "\n".join(lines)
 
 
 def cmd_status(a) -> int:
@@ -129,7 +149,7 @@ def cmd_status(a) -> int:
         text.append(f"{name}: {d.get('kind')} {'ok' if d.get('ok') else 'NOT OK: ' + str(d.get('error'))}")
     if s.get("last_result"):
         lr = s["last_result"]
-        text.append(f"last run {lr['run_id']}: {lr['status']} ({lr['reason']})")
+        text.append(f"last run {lr['run_id']}: {lr['status']} ({lr['reason']}); {verdict_sentence(lr)}")
     out(a, s, "\n".join(text))
     return EXIT_OK
 
@@ -148,7 +168,7 @@ def cmd_watch(a) -> int:
                 out(a, {"state": "idle"}, "no run in progress")
                 return EXIT_OK
             # the run ended before we looked: report how it closed
-            out(a, last, f"run {last['run_id']}: {last['status']} ({last['reason']})")
+            out(a, last, closed_text(last))
             return EXIT_OK if closed_ok(last) else EXIT_FAILED
         closed = follow(c.subscribe(), show=not a.json, total=s["frames_total"],
                         on_event=print_json if a.json else None)  # --json: one line per update
@@ -156,7 +176,7 @@ def cmd_watch(a) -> int:
         out(a, {"error": "the daemon closed the connection"}, "the daemon closed the connection")
         return EXIT_FAILED
     if not a.json:  # under --json the run_closed event was the last line
-        print(f"run {closed['run_id']}: {closed['status']} ({closed['reason']})")
+        print(closed_text(closed))
     return EXIT_OK if closed_ok(closed) else EXIT_FAILED
 
 

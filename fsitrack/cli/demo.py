@@ -4,8 +4,9 @@ Starts the daemon in-process with the default configuration (the embedded
 simulated bench), then, as a client over the control socket, runs one
 *monitor* run in which the stage carries the object through the FOV: the
 background is recorded, the entry threshold fires, the object is tracked and
-imaged until it leaves.  Prints the tracking RMSE against the stage's logged
-truth, PSNR/SSIM against the scene's truth, and where the pictures are.
+imaged until it leaves.  Prints the run's verdict and quality figures, the tracking RMSE
+against the stage's logged truth, PSNR/SSIM against the scene's truth, and where the
+pictures are; exits 0 only when the verdict is ``success``.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import sys
 import threading
 from pathlib import Path
 
-from fsitrack.cli.common import EXIT_FAILED, EXIT_OK, follow, say
+from fsitrack.cli.common import EXIT_FAILED, EXIT_OK, follow, quality_lines, say, verdict_sentence
 
 #: The demo's run: the paper's second experiment in miniature (3-step, interval sampling,
 #: the stage at 20 cm/s through the FOV).  The threshold is 98 % of the full-entry signal
@@ -31,9 +32,6 @@ DEMO_THRESHOLD_FRACTION = 0.98
 
 
 def run_demo(a) -> int:
-    import numpy as np
-
-    from fsitrack import metrics
     from fsitrack.config import default_config_path, load_config
     from fsitrack.daemon.client import Client
     from fsitrack.daemon.daemon import Daemon
@@ -101,21 +99,22 @@ def run_demo(a) -> int:
     found = newest_results(run_dir)
     summary = json.loads((found[1] / "summary.json").read_text()) if found else {}
     res = found[1] if found else run_dir / "results"
+    q = closed.get("quality") or summary.get("quality") or {}
     doc = {"run_id": run_id, "status": closed["status"], "reason": closed["reason"],
-           "trigger_latency_s": closed.get("trigger_latency_s"),
+           "verdict": closed.get("verdict"), "verdict_reasons": closed.get("verdict_reasons") or [],
+           "quality": q, "trigger_latency_s": closed.get("trigger_latency_s"),
            "frames_acquired": closed.get("frames_acquired"),
            "frames_reconstructed": summary.get("frames_reconstructed"),
            "tracking_rmse_px": summary.get("tracking_rmse_px"), "run_dir": str(run_dir)}
-    if summary.get("truth_initial_px") and (res / "image.npy").exists():
-        img = np.load(res / "image.npy")
-        truth = bench.scene_truth(*summary["truth_initial_px"], tuple(summary["image_origin_px"]), img.shape)
-        doc.update(metrics.image_scores(img, truth))
+    if q.get("psnr_db") is not None:  # against the bench's truth image (results/truth_image.npy)
+        doc.update(psnr_db=q["psnr_db"], ssim=q["ssim"])
     doc["pictures"] = {name: str(res / name) for name in
                        ("panel.png", "image.png", "edges.png", "trajectory.png") if (res / name).exists()}
     if a.json:
         print(json.dumps(doc, sort_keys=True))
     else:
         print(f"run {doc['run_id']}: {doc['status']} ({doc['reason']})")
+        print(f"  {verdict_sentence(doc)}")
         if doc.get("trigger_latency_s") is not None:
             ms = doc["trigger_latency_s"] * 1e3
             print(f"  trigger latency {ms:.2f} ms (threshold crossing -> first pattern)")
@@ -124,9 +123,12 @@ def run_demo(a) -> int:
             print(f"  tracking RMSE vs the stage's logged truth: {doc['tracking_rmse_px']:.3f} px")
         if "psnr_db" in doc:
             print(f"  image vs the scene's truth: PSNR {doc['psnr_db']:.2f} dB, SSIM {doc['ssim']:.3f}")
+        for line in quality_lines(q):
+            print(f"  {line}")
         for name, p in doc["pictures"].items():
             print(f"  {name}: {p}")
-    return EXIT_OK if doc["status"] == "success" and doc.get("tracking_rmse_px") is not None else EXIT_FAILED
+    # exit 0 only for good data: a run that ended but whose tracking cannot be trusted is no success
+    return EXIT_OK if doc["verdict"] == "success" else EXIT_FAILED
 
 
 def add_parsers(sub) -> None:

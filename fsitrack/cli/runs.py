@@ -6,7 +6,37 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from fsitrack.cli.common import EXIT_FAILED, EXIT_OK, add_daemon_options, client, out, say, store
+from fsitrack.cli.common import (
+    EXIT_FAILED,
+    EXIT_OK,
+    add_daemon_options,
+    client,
+    out,
+    quality_lines,
+    say,
+    store,
+    verdict_sentence,
+)
+
+
+def run_line(r: dict) -> str:
+    """One stored run: date (UTC start), mode, frames, status, verdict, then the figures that
+    judge it (tracking RMSE where there is a truth, tracking SNR, image SNR)."""
+    stop = r.get("stop") or {}
+    q = stop.get("quality") or {}
+    date = (r.get("start_time") or "?")[:19].replace("T", " ")
+    frames = stop.get("frames_acquired", stop.get("frames"))
+    frames = "-" if frames is None else frames
+    figs = []
+    if q.get("tracking_rmse_px") is not None:
+        figs.append(f"rmse {q['tracking_rmse_px']:.3g} px")
+    if q.get("tracking_snr") is not None:
+        figs.append(f"track snr {q['tracking_snr']:.0f}")
+    if q.get("image_snr_db") is not None:
+        figs.append(f"image snr {q['image_snr_db']:.1f} dB")
+    verdict = stop.get("verdict") or ("-" if r.get("status") == "open" else "no verdict")
+    return (f"{r.get('run_id')}  {date}  {r.get('mode'):<7}  {frames:>6} frames  "
+            f"{r.get('status'):<9}  {verdict:<8}  {', '.join(figs)}").rstrip()
 
 
 def cmd_runs(a) -> int:
@@ -17,8 +47,9 @@ def cmd_runs(a) -> int:
             runs = c.call("runs.list")
     except Exception:  # reading the store needs no daemon
         runs = [jsonable(r) for r in store(a).list_runs()]
-    lines = [f"{r.get('run_id')}  {r.get('mode')}  {r.get('status')}" for r in runs]
-    out(a, runs, "\n".join(lines) if lines else "no runs")
+    head = "run id  date (UTC)  mode  frames  status  verdict  quality"
+    lines = [run_line(r) for r in runs]
+    out(a, runs, "\n".join([head, *lines]) if lines else "no runs")
     return EXIT_OK
 
 
@@ -42,10 +73,15 @@ def cmd_show(a) -> int:
         traj = read_trajectory_csv(res / "trajectory.csv")
         truth = read_truth_file(Path(info.path) / TRUTH)
         n = traj["t_s"].size
-        shown = None if truth is None else {"dx_px": truth["dx_px"][:n], "dy_px": truth["dy_px"][:n]}
-        panel = render_panel(Path(a.out) if a.out else panel, img, edges, traj, traj["t_s"], summary, shown)
+        shown = None if truth is None or not summary.get("tracking", True) else \
+            {"dx_px": truth["dx_px"][:n], "dy_px": truth["dy_px"][:n]}
+        truth_img = np.load(res / "truth_image.npy") if (res / "truth_image.npy").exists() else None
+        panel = render_panel(Path(a.out) if a.out else panel, img, edges, traj, traj["t_s"], summary, shown,
+                             truth_img)
+    text = [f"{panel} (results version {version}: {res.name}/)", verdict_sentence(summary),
+            *quality_lines(summary.get("quality"))]
     out(a, {"panel": str(panel), "results_version": version, "results_dir": str(res), **summary},
-        f"{panel} (results version {version}: {res.name}/)")
+        "\n".join(text))
     return EXIT_OK
 
 

@@ -126,3 +126,33 @@ def load_calibration(path) -> Calibration:
     except json.JSONDecodeError as e:
         raise CalibrationFileError(f"{path}: not JSON ({e})") from e
     return Calibration.from_json(doc, str(path))
+
+
+def image_scale(config: dict | None) -> dict:
+    """The image scale a run's pictures and its jump test use, from its config (the manifest's
+    ``config`` snapshot, a dict): ``{"mm_per_px", "source"}``.
+
+    The stored calibration's (``calibration.path``, else ``<state_dir>/calibration.json``) when
+    it can be read; on the simulated bench, its own optics (``bench.stage_mapping.mm_per_px``:
+    the truth of a simulation); else ``optics.mm_per_px``, the value the optics were designed for
+    (``source`` says "nominal"); ``mm_per_px`` None when the config names none.
+    """
+    config = config or {}
+    cal_path = (config.get("calibration") or {}).get("path")
+    state_dir = config.get("state_dir")
+    path = Path(cal_path) if cal_path else None
+    if path is None and state_dir:
+        path = Path(state_dir).expanduser() / "calibration.json"
+    if path is not None and path.exists():
+        try:
+            return {"mm_per_px": float(load_calibration(path).mm_per_px), "source": f"calibration {path}"}
+        except CalibrationFileError:
+            pass  # a damaged file: the nominal scale, and the source says so
+    kinds = {(d or {}).get("kind") for d in (config.get("devices") or {}).values()}
+    bench = ((config.get("bench") or {}).get("stage_mapping") or {}).get("mm_per_px")
+    if kinds == {"sim"} and bench:
+        return {"mm_per_px": float(bench), "source": "the simulated bench's optics"}
+    nominal = (config.get("optics") or {}).get("mm_per_px")
+    if nominal:
+        return {"mm_per_px": float(nominal), "source": "nominal (optics.mm_per_px; not calibrated)"}
+    return {"mm_per_px": None, "source": "no scale: no calibration and no optics.mm_per_px"}

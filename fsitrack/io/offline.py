@@ -7,6 +7,7 @@ plan file (:mod:`fsitrack.io.plan_file`) and a 1-D ``samples.npy`` in plan order
 from __future__ import annotations
 
 import functools
+import json
 import os
 import time
 from collections.abc import Callable
@@ -14,11 +15,13 @@ from pathlib import Path
 
 import numpy as np
 
+from fsitrack import quality
 from fsitrack.errors import BadInput
 from fsitrack.pipeline import FramePipeline
 from fsitrack.plan import FrameLayout, Plan
 
 from . import plan_file
+from .calibration import image_scale
 from .results import write_results
 
 
@@ -152,7 +155,8 @@ def reconstruct_arrays(
     return pipe, image, edges, summary
 
 
-#: ``write(image, edges, trajectory, t_s, summary, truth) -> {name: path}``: where results go
+#: ``write(image, edges, trajectory, t_s, summary, truth, truth_image=None) -> {name: path}``: where
+#: results go
 ResultsWriter = Callable[..., dict]
 
 
@@ -167,35 +171,54 @@ def reconstruct(
     frames: int | None = None,
     truth: dict[str, np.ndarray] | None = None,
     summary: dict | None = None,
+    run: dict | None = None,
+    limits: quality.Limits | None = None,
+    truth_image: Callable[..., np.ndarray] | None = None,
 ) -> dict:
     """The one way results are made, for a live run and for ``fsitrack reconstruct`` alike:
-    reconstruct (:func:`reconstruct_arrays`), score the trajectory against ``truth`` (the
-    stage's ground truth per frame, ``truth.csv``) and hand every file to ``write``.
+    reconstruct (:func:`reconstruct_arrays`), measure the quality figures and the verdict
+    (:mod:`fsitrack.quality`: against ``truth``, the stage's ground truth per frame,
+    ``truth.csv``, where there is one) and hand every file to ``write``.
+
+    ``run`` is how the run closed, for its verdict: ``status``, ``reason``, ``faults`` (the
+    device or storage faults it survived), ``mode``; without it (files given offline) the data
+    alone is judged.  ``limits``: the stage's speed and acceleration and the image scale (the
+    jump test), :class:`fsitrack.quality.Limits`.  ``truth_image(x0, y0, origin, shape)``: the
+    simulated bench's scene with the object's top-left at the truth's first position, in the
+    image's window (written as ``truth_image.npy``, scored as PSNR and SSIM).
 
     Returns the summary written to ``summary.json``: the reconstruction's fields,
     ``pattern_rate_hz``, ``tracking_rmse_px`` (raw), ``tracking_rmse_smoothed_px`` and
-    ``truth_initial_px`` when there is a truth
-    (tracking runs only: an fsi run claims no tracking), ``summary``'s fields and ``files``.
+    ``truth_initial_px`` when there is a truth (tracking runs only: an fsi run claims no
+    tracking), ``quality``, ``verdict``, ``verdict_reasons``, ``summary``'s fields and ``files``.
     """
     pipe, image, edges, doc = reconstruct_arrays(plan, samples, background, correct, frames)
     n = pipe.frames_done
     traj = pipe.trajectory()
     t_s = np.arange(n) * pipe.per / pattern_rate_hz
     doc["pattern_rate_hz"] = float(pattern_rate_hz)
-    shown = None
-    if truth is not None and pipe.layout.tracking and n:
-        from fsitrack import metrics
-
-        if truth["dx_px"].size < n:
-            raise InputError(f"truth: {truth['dx_px'].size} frames, the reconstruction has {n}")
-        shown = {"dx_px": truth["dx_px"][:n], "dy_px": truth["dy_px"][:n]}
-        doc["tracking_rmse_px"] = metrics.trajectory_rmse(traj["dx_px"], traj["dy_px"],
-                                                           shown["dx_px"], shown["dy_px"])
-        doc["tracking_rmse_smoothed_px"] = metrics.trajectory_rmse(
-            traj["dx_smooth_px"], traj["dy_smooth_px"], shown["dx_px"], shown["dy_px"])
+    if truth is not None and n and truth["dx_px"].size < n:
+        raise InputError(f"truth: {truth['dx_px'].size} frames, the reconstruction has {n}")
+    has_truth = truth is not None and n > 0
+    shown = {"dx_px": truth["dx_px"][:n], "dy_px": truth["dy_px"][:n]} if has_truth else None
+    truth_img = None
+    if has_truth and truth_image is not None:
+        truth_img = truth_image(float(truth["x_px"][0]), float(truth["y_px"][0]),
+                                tuple(doc["image_origin_px"]), image.shape)
+    q = quality.figures(pipe, image, doc["image_origin_px"], pattern_rate_hz, shown, truth_img,
+                        limits or quality.Limits())
+    if has_truth and pipe.layout.tracking:
+        doc["tracking_rmse_px"] = q["tracking_rmse_px"]
+        doc["tracking_rmse_smoothed_px"] = q["tracking_rmse_smoothed_px"]
         doc["truth_initial_px"] = [float(truth["x_px"][0]), float(truth["y_px"][0])]
+    else:
+        shown = None  # an fsi run claims no tracking: its panel shows none
     doc.update(summary or {})
-    paths = write(image, edges, traj, t_s, doc, shown)
+    run = run or {}
+    doc["quality"] = q
+    doc.update(quality.judge(run.get("status", "success"), run.get("reason", "reconstructed offline"), q,
+                             run.get("faults", ()), run.get("mode")))
+    paths = write(image, edges, traj, t_s, doc, shown, truth_image=truth_img)
     doc["files"] = {k: Path(v).name for k, v in paths.items()}
     return doc
 
@@ -247,13 +270,50 @@ def reconstruct_stored(run_dir: str | os.PathLike, *, correct: bool = True,
         bg = None
     manifest = rf.read_json(run_dir / rf.MANIFEST) or {}
     stop = rf.read_json(run_dir / rf.STOP) or {}
+    config = manifest.get("config") or {}
     if pattern_rate_hz is None:
-        pattern_rate_hz = float(((manifest.get("config") or {}).get("optics") or {}).get("pattern_rate_hz")
-                                or 20_000.0)
+        pattern_rate_hz = float((config.get("optics") or {}).get("pattern_rate_hz") or 20_000.0)
+    older = rf.newest_results(run_dir)
     version, out = rf.next_results_dir(run_dir)
+    scale = stop.get("image_scale") or image_scale(config)
     summary = {"run_id": manifest.get("run_id", run_dir.name), "results_version": version,
-               "frames_acquired": stop.get("frames_acquired"), "exit_frame": stop.get("exit_frame")}
+               "frames_acquired": stop.get("frames_acquired"), "exit_frame": stop.get("exit_frame"),
+               "image_scale": scale}
+    run = {"status": stop.get("status", "success") if stop else "interrupted",
+           "reason": stop.get("reason", "no stop record"),
+           "faults": [stop["degraded"]] if stop.get("degraded") else [], "mode": manifest.get("mode")}
     doc = reconstruct(plan, samples, functools.partial(write_results, out), bg,
                       pattern_rate_hz=pattern_rate_hz, correct=correct, frames=stop.get("exit_frame"),
-                      truth=rf.read_truth_file(run_dir / rf.TRUTH), summary=summary)
+                      truth=rf.read_truth_file(run_dir / rf.TRUTH), summary=summary, run=run,
+                      limits=run_limits(config, scale),
+                      truth_image=_earlier_truth_image(older[1] if older else None))
     return out, doc
+
+
+def run_limits(config: dict | None, scale: dict | None) -> quality.Limits:
+    """The :class:`~fsitrack.quality.Limits` of a run on this config (the manifest's snapshot):
+    the stage's configured max speed and acceleration, the image scale (:func:`image_scale`)."""
+    stage = ((config or {}).get("devices") or {}).get("stage") or {}
+    return quality.Limits(max_speed_mm_s=stage.get("max_speed_mm_s"),
+                          max_accel_mm_s2=stage.get("max_accel_mm_s2"),
+                          mm_per_px=(scale or {}).get("mm_per_px"))
+
+
+def _earlier_truth_image(results: Path | None) -> Callable[..., np.ndarray] | None:
+    """The truth image an earlier results version holds (written when the simulated bench knew
+    the scene), for the same window; None without one."""
+    path = None if results is None else results / "truth_image.npy"
+    if path is None or not path.exists():
+        return None
+    try:
+        old = np.load(path, allow_pickle=False)
+        rf_summary = json.loads((results / "summary.json").read_text())
+    except (OSError, ValueError):
+        return None
+
+    def same_window(x0, y0, origin, shape):
+        if tuple(old.shape) != tuple(shape) or list(rf_summary.get("image_origin_px") or []) != list(origin):
+            return None
+        return old
+
+    return same_window

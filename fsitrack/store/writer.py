@@ -482,7 +482,8 @@ class RunWriter:
 
     def write_results(self, image: np.ndarray, edges: np.ndarray, traj: Mapping[str, np.ndarray],
                       t_s: np.ndarray, summary: Mapping,
-                      truth: Mapping[str, np.ndarray] | None = None) -> dict[str, Path]:
+                      truth: Mapping[str, np.ndarray] | None = None,
+                      truth_image: np.ndarray | None = None) -> dict[str, Path]:
         """:func:`fsitrack.io.results.write_results` into ``results/``, then fsync every file.
 
         Flushes first, so a deleted run directory is re-created before results go into it;
@@ -490,7 +491,8 @@ class RunWriter:
         self.flush()
         outdir = self.path / RESULTS
         try:
-            paths = results_io.write_results(outdir, image, edges, traj, t_s, summary, truth)
+            paths = results_io.write_results(outdir, image, edges, traj, t_s, summary, truth,
+                                              truth_image=truth_image)
             for p in paths.values():
                 fd = os.open(p, os.O_RDONLY)
                 try:
