@@ -26,8 +26,8 @@ and from the stage's truth where there is one:
 * ``frames_partly_outside`` — frames in which the object's box (found in the image, around the
   first-frame position) moved by the displacement (the truth's where known, else the smoothed
   tracking) sticks out of the field of view by more than :attr:`Limits.outside_fraction` of its
-  size, or in which a tracking magnitude falls under ``1 - outside_fraction`` of the run's
-  plateau (a part of the object is out of the light);
+  size (the tracking magnitudes are no such evidence: over a structured background they change
+  by 13 % with the object inside);
 * ``psnr_db`` / ``ssim`` — against the simulated bench's truth image, when there is one
   (:func:`fsitrack.metrics.image_scores`);
 * ``truth_motion_px`` — how far the truth says the object moved (an fsi run has no motion
@@ -245,10 +245,6 @@ def _partly_outside(pipe, image, origin, dx, dy, lim: Limits) -> tuple[int | Non
     f = lim.outside_fraction
     out = ((-(x + lo_x) > f * w) | (x + hi_x - (lay.M - 1) > f * w)
            | (-(y + lo_y) > f * h) | (y + hi_y - (lay.N - 1) > f * h))
-    amp = pipe.amp[:n]
-    plateau = np.percentile(amp, 90, axis=0)
-    if np.all(plateau > 0):
-        out |= np.any(amp < (1.0 - f) * plateau, axis=1)
     return int(out.sum()), None
 
 

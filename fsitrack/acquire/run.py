@@ -27,6 +27,7 @@ run (the state, the published snapshot, the last result).  The steps, in order
 from __future__ import annotations
 
 import collections
+import dataclasses
 import threading
 import time
 import traceback
@@ -104,6 +105,8 @@ class Run:
         self.scale: dict = image_scale(manager.config_snapshot)
         #: the simulated bench's scene, for the truth image beside ours (None on a real rig)
         self.scene_truth: Callable[..., np.ndarray] | None = None
+        #: the stage's speed and acceleration and the image scale, for the jump test
+        self.limits = run_limits(manager.config_snapshot, self.scale)
         self.program_error: BaseException | None = None
         self.program_error_t: float | None = None
         #: the longest time one block spent in the acquisition loop (storage + pipeline), seconds:
@@ -239,6 +242,14 @@ class Run:
                                    f"{self.m.geometry}")
         self.rate_hz = rig.rate_hz
         self.scene_truth = getattr(rig.bench, "scene_truth", None)
+        bench_scale = getattr(getattr(rig.bench, "mapping", None), "mm_per_px", None)
+        if bench_scale and not str(self.scale.get("source", "")).startswith("calibration"):
+            self.scale = {"mm_per_px": float(bench_scale), "source": "the simulated bench's optics"}
+        stage_cfg = getattr(rig.stage, "config", None)  # what the driver lets the stage do
+        self.limits = run_limits(self.m.config_snapshot, self.scale)
+        if stage_cfg is not None:
+            self.limits = dataclasses.replace(self.limits, max_speed_mm_s=stage_cfg.max_speed_mm_s,
+                                              max_accel_mm_s2=stage_cfg.max_accel_mm_s2)
         self.prepare(rig)
         logger = program = None
         if self.mode == Mode.MONITOR:
@@ -565,7 +576,7 @@ class Run:
                               summary={"run_id": self.run_id, "results_version": 1,
                                        "frames_acquired": pipe.frames_done, "exit_frame": self.exit_frame,
                                        "image_scale": self.scale},
-                              run=run, limits=run_limits(self.m.config_snapshot, self.scale),
+                              run=run, limits=self.limits,
                               truth_image=self.scene_truth)
         except OSError as e:  # a StorageError too: the raw data is the run, results are rebuilt from it
             err = StorageError.wrap(e, self.writer.path, "writing results")

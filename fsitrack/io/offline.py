@@ -285,7 +285,7 @@ def reconstruct_stored(run_dir: str | os.PathLike, *, correct: bool = True,
     doc = reconstruct(plan, samples, functools.partial(write_results, out), bg,
                       pattern_rate_hz=pattern_rate_hz, correct=correct, frames=stop.get("exit_frame"),
                       truth=rf.read_truth_file(run_dir / rf.TRUTH), summary=summary, run=run,
-                      limits=run_limits(config, scale),
+                      limits=_stored_limits(stop) or run_limits(config, scale),
                       truth_image=_earlier_truth_image(older[1] if older else None))
     return out, doc
 
@@ -297,6 +297,15 @@ def run_limits(config: dict | None, scale: dict | None) -> quality.Limits:
     return quality.Limits(max_speed_mm_s=stage.get("max_speed_mm_s"),
                           max_accel_mm_s2=stage.get("max_accel_mm_s2"),
                           mm_per_px=(scale or {}).get("mm_per_px"))
+
+
+def _stored_limits(stop: dict) -> quality.Limits | None:
+    """The limits the live run judged by (its stop record's ``quality.limits``), when it has them."""
+    lim = (stop.get("quality") or {}).get("limits")
+    try:
+        return quality.Limits(**lim) if isinstance(lim, dict) else None
+    except TypeError:  # a record from another version: the config's limits instead
+        return None
 
 
 def _earlier_truth_image(results: Path | None) -> Callable[..., np.ndarray] | None:

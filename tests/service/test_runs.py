@@ -412,3 +412,112 @@ def test_the_live_image_stays_finite_while_the_object_is_out_of_view(tmp_path):
     result = m.wait(300)
     assert result["status"] == "success", result
     assert bad == [], f"non-finite live images at frames {bad}"
+
+
+# ---------------------------------------------------------------- verdicts (issue 11 item 4)
+def _strict(path) -> dict:
+    """A JSON file with no NaN or infinity in it (json.loads would accept them)."""
+    text = path.read_text()
+    doc = json.loads(text, parse_constant=lambda c: pytest.fail(f"{path.name} holds {c}"))
+    return doc
+
+
+def test_a_track_run_that_carries_the_object_out_of_view_is_degraded(tmp_path):
+    """`start --mode track --stage ...` whose stage program carries the object past the FOV's edge
+    ended "success (all frames acquired)" with a tracking RMSE of 164 px: its verdict is degraded,
+    with the reasons, in the result, stop.json and summary.json; `degraded` keeps its meaning
+    (device and storage faults only)."""
+    m = manager(tmp_path)
+    # x = -30 + mm / 0.435: 6.8 px at 16 mm, 39 px at 30 mm: a 10 px object leaves the 32 px FOV
+    req = RunRequest(mode="track", frames=500, steps=4,
+                     stage=StageProgram(kind="single_pass", start_mm=16, end_mm=30, speed_mm_s=60, log_hz=500))
+    run_id = m.start(req)
+    result = m.wait(120)
+    assert result["status"] == "success" and result["reason"] == "all frames acquired", result
+    assert result["verdict"] == "degraded", result
+    reasons = result["verdict_reasons"]
+    assert any(r.startswith("tracking RMSE") for r in reasons), reasons
+    assert any("partly outside the field of view" in r for r in reasons), reasons
+    assert "degraded" not in result  # no device or storage fault
+    info = RunStore(tmp_path / "state").get(run_id)
+    stop, summary = _strict(info.paths["stop"]), _strict(info.path / "results" / "summary.json")
+    for doc in (stop, summary):
+        assert doc["verdict"] == "degraded" and doc["verdict_reasons"] == reasons
+        q = doc["quality"]
+        assert q["tracking_rmse_px"] > 2.0 and q["frames_partly_outside"] > 0 and q["frames"] == 500
+        assert all(q[k] is not None or k in q["why_null"] for k in q)
+
+
+def test_a_good_track_run_is_a_success_with_its_figures_and_the_truth_image(tmp_path):
+    m = manager(tmp_path)
+    req = RunRequest(mode="track", frames=300, steps=4,
+                     stage=StageProgram(kind="single_pass", start_mm=16, end_mm=22, speed_mm_s=20, log_hz=500))
+    run_id = m.start(req)
+    result = m.wait(120)
+    assert result["verdict"] == "success" and result["verdict_reasons"] == [], result
+    q = result["quality"]
+    assert q["tracking_rmse_px"] < 0.5 and q["tracking_snr"] > 10 and q["low_snr_frames"] == 0
+    assert q["frames_partly_outside"] == 0 and q["image_snr_db"] > 10
+    assert q["impossible_jumps"] == 0  # against the stage driver's own speed and acceleration limits
+    res = RunStore(tmp_path / "state").get(run_id).path / "results"
+    truth = np.load(res / "truth_image.npy")  # the bench knew the scene: its truth beside ours
+    assert truth.shape == np.load(res / "image.npy").shape and truth.max() > 0
+    assert q["psnr_db"] > 15 and 0 < q["ssim"] <= 1
+    summary = _strict(res / "summary.json")
+    assert summary["image_scale"] == {"mm_per_px": 0.435, "source": "the simulated bench's optics"}
+
+
+def test_a_fault_degraded_run_is_degraded_with_the_fault_in_its_reasons(tmp_path):
+    import contextlib
+
+    from fsitrack.drivers.dmd.errors import DeviceDisconnected
+
+    inner = rigs.sim_rig_factory(BENCH, stage_config=FAST_STAGE, emulator_settings=fast_emulator())
+
+    @contextlib.contextmanager
+    def closing_fails():
+        with inner() as rig:
+            yield rig
+        raise DeviceDisconnected("DMD controller disconnected while closing")
+
+    m = RunManager(closing_fails, RunStore(tmp_path / "state"), (M, N, 2), cache_dir=tmp_path / "cache")
+    m.start(RunRequest(mode="track", frames=50))
+    result = m.wait(120)
+    assert result["status"] == "success" and result["degraded"].startswith("dmd close"), result
+    assert result["verdict"] == "degraded"
+    assert result["verdict_reasons"][0].startswith("a device or storage fault: dmd close while finishing")
+
+
+def test_an_aborted_run_has_the_verdict_aborted(tmp_path):
+    m = manager(tmp_path)
+    m.start(RunRequest(mode="track", frames=500, stage=StageProgram(kind="single_pass", start_mm=16,
+                                                                     end_mm=22, speed_mm_s=5)))
+    m.abort()
+    result = m.wait(120)
+    assert result["status"] == "aborted" and result["verdict"] == "aborted", result
+    assert result["verdict_reasons"] and "quality" in result
+
+
+def test_runs_and_show_print_date_mode_frames_verdict_and_the_figures(tmp_path, capsys):
+    from fsitrack.cli import main
+
+    m = manager(tmp_path)
+    run_id = m.start(RunRequest(mode="track", frames=500, steps=4, stage=StageProgram(
+        kind="single_pass", start_mm=16, end_mm=30, speed_mm_s=60, log_hz=500)))
+    m.wait(120)
+    cfg = tmp_path / "cfg.toml"
+    from fsitrack.config import default_config_path
+
+    shipped = default_config_path().read_text()  # the simulated bench's config, this state dir
+    cfg.write_text(shipped.replace('state_dir = "~/.local/state/fsitrack"', f'state_dir = "{tmp_path / "state"}"'))
+    assert main(["runs", "--config", str(cfg)]) == 0
+    line = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith(run_id)][0]
+    date = RunStore(tmp_path / "state").get(run_id).start_time[:10]
+    assert date in line and "track" in line and "500 frames" in line and "degraded" in line, line
+    assert "rmse" in line and "image snr" in line, line
+    assert main(["show", run_id, "--config", str(cfg)]) == 0
+    text = capsys.readouterr().out
+    assert "verdict: degraded: tracking RMSE" in text, text
+    for figure in ("tracking RMSE vs stage truth:", "tracking SNR", "image SNR:", "impossible jumps:",
+                   "partly outside the FOV:"):
+        assert figure in text, (figure, text)
