@@ -306,8 +306,10 @@ class RunManager:
             self.last_result = result or {"run_id": run.run_id, "status": status.value, "reason": reason}
             lr = self.last_result
             level = (log.error if status.value == "failed" else
-                     log.warning if lr.get("degraded") or status.value == "aborted" else log.info)
+                     log.warning if lr.get("degraded") or lr.get("verdict", "success") != "success"
+                     else log.info)
             level("run.closed", run_id=run.run_id, status=status.value, reason=reason,
+                  verdict=lr.get("verdict"), verdict_reasons=lr.get("verdict_reasons"),
                   degraded=lr.get("degraded"), frames_acquired=lr.get("frames_acquired"),
                   tracking_rmse_px=lr.get("tracking_rmse_px"))
             if self._state not in (State.FINISHING, State.ERROR):

@@ -430,7 +430,8 @@ def test_a_track_run_that_carries_the_object_out_of_view_is_degraded(tmp_path):
     m = manager(tmp_path)
     # x = -30 + mm / 0.435: 6.8 px at 16 mm, 39 px at 30 mm: a 10 px object leaves the 32 px FOV
     req = RunRequest(mode="track", frames=500, steps=4,
-                     stage=StageProgram(kind="single_pass", start_mm=16, end_mm=30, speed_mm_s=60, log_hz=500))
+                     stage=StageProgram(kind="single_pass", start_mm=16, end_mm=30, speed_mm_s=60,
+                                        log_hz=500))
     run_id = m.start(req)
     result = m.wait(120)
     assert result["status"] == "success" and result["reason"] == "all frames acquired", result
@@ -451,7 +452,8 @@ def test_a_track_run_that_carries_the_object_out_of_view_is_degraded(tmp_path):
 def test_a_good_track_run_is_a_success_with_its_figures_and_the_truth_image(tmp_path):
     m = manager(tmp_path)
     req = RunRequest(mode="track", frames=300, steps=4,
-                     stage=StageProgram(kind="single_pass", start_mm=16, end_mm=22, speed_mm_s=20, log_hz=500))
+                     stage=StageProgram(kind="single_pass", start_mm=16, end_mm=22, speed_mm_s=20,
+                                        log_hz=500))
     run_id = m.start(req)
     result = m.wait(120)
     assert result["verdict"] == "success" and result["verdict_reasons"] == [], result
@@ -509,9 +511,10 @@ def test_runs_and_show_print_date_mode_frames_verdict_and_the_figures(tmp_path, 
     from fsitrack.config import default_config_path
 
     shipped = default_config_path().read_text()  # the simulated bench's config, this state dir
-    cfg.write_text(shipped.replace('state_dir = "~/.local/state/fsitrack"', f'state_dir = "{tmp_path / "state"}"'))
+    state = tmp_path / "state"
+    cfg.write_text(shipped.replace('state_dir = "~/.local/state/fsitrack"', f'state_dir = "{state}"'))
     assert main(["runs", "--config", str(cfg)]) == 0
-    line = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith(run_id)][0]
+    line = next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith(run_id))
     date = RunStore(tmp_path / "state").get(run_id).start_time[:10]
     assert date in line and "track" in line and "500 frames" in line and "degraded" in line, line
     assert "rmse" in line and "image snr" in line, line

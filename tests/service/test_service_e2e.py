@@ -75,6 +75,10 @@ def test_start_status_watch_and_refused_second_start(daemon, tmp_path):
     lines = [json.loads(line) for line in w.stdout.splitlines()]  # one JSON document per update
     closed = lines[-1]
     assert closed["kind"] == "run_closed" and closed["run_id"] == run_id and closed["status"] == "success"
+    assert closed["verdict"] in ("success", "degraded") and "quality" in closed
+    plain = cli(cfg, "watch")  # idle now: how the last run closed, with its verdict and figures
+    assert f"run {run_id}: success" in plain.stdout and "verdict: " in plain.stdout, plain.stdout
+    assert "image SNR:" in plain.stdout and "frames in the image: 400" in plain.stdout, plain.stdout
     runs = json.loads(cli(cfg, "runs", "--json").stdout)
     assert any(r["run_id"] == run_id for r in runs)
     show = cli(cfg, "show", run_id, "--json")
@@ -89,7 +93,11 @@ def test_stop_mid_run_keeps_data_and_closes_stopped(daemon):
                         stage={"kind": "back_and_forth", "start_mm": 30, "end_mm": 60,
                                "speed_mm_s": 20, "legs": 20})["run_id"]
     wait_state(daemon, {"acquiring"})
-    assert cli(daemon.cfg, "stop").returncode == 0
+    r = cli(daemon.cfg, "stop")
+    assert r.returncode == 0, r.stderr
+    # stop waits for the close and prints how the run closed and its verdict sentence
+    assert f"stopping run {run_id}" in r.stdout and f"\nrun {run_id}: " in r.stdout, r.stdout
+    assert "verdict: " in r.stdout and "tracking SNR" in r.stdout, r.stdout
     wait_state(daemon, {"idle"})
     info = RunStore(daemon.cfg.parent / "state").get(run_id)
     stop = json.loads((info.path / "stop.json").read_text())
@@ -157,7 +165,7 @@ def test_demo_prints_rmse_scores_and_pictures(tmp_path):
                        env=dict(os.environ, FSITRACK_CACHE_DIR=str(tmp_path / "cache")))
     assert r.returncode == 0, r.stderr[-2000:]
     doc = json.loads(r.stdout.strip().splitlines()[-1])
-    assert doc["status"] == "success"
+    assert doc["status"] == "success" and doc["verdict"] == "success"
     assert doc["tracking_rmse_px"] < 0.5
     assert doc["psnr_db"] > 20 and doc["ssim"] > 0.5
     assert 0 <= doc["trigger_latency_s"] < 0.05
