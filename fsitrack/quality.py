@@ -18,7 +18,8 @@ and from the stage's truth where there is one:
   is not seen there: its phase is noise);
 * ``image_snr_db`` — the phase-corrected spectrum's power over its noise (Parseval: the plain
   iFFT image's signal variance over its noise variance), ``10 log10((sum |C|^2 - K sigma_c^2)
-  / (K sigma_c^2))`` over the ``K`` measured coefficients but DC;
+  / (K sigma_c^2))`` over the ``K`` measured coefficients but DC (at least
+  :data:`IMAGE_SNR_FLOOR_DB`: a spectrum no stronger than its noise);
 * ``impossible_jumps`` — frames whose tracked displacement moves, from the frame before, by more
   than the stage can in one frame period at its maximum speed, or whose second difference exceeds
   what its maximum acceleration allows, each by more than :attr:`Limits.jump_floor_px` plus
@@ -56,6 +57,9 @@ import numpy as np
 from . import metrics, wiener
 
 VERDICTS = ("success", "degraded", "aborted", "failed")  # in order of severity
+
+#: The image SNR reported when the spectrum holds no more power than its noise (no object seen).
+IMAGE_SNR_FLOOR_DB = -30.0
 
 
 @dataclass(frozen=True)
@@ -261,9 +265,8 @@ def _image_snr_db(pipe) -> tuple[float | None, str | None]:
     if K == 0:
         return None, "no coefficient but DC measured"
     signal = float(np.sum(np.abs(S[measured]) ** 2)) - K * noise
-    if signal <= 0:
-        return None, "the spectrum holds no more power than its noise"
-    return _num(10.0 * math.log10(signal / (K * noise))), None
+    ratio = max(signal / (K * noise), 10.0 ** (IMAGE_SNR_FLOOR_DB / 10.0))
+    return _num(10.0 * math.log10(ratio)), None
 
 
 # ------------------------------------------------------------------ the verdict

@@ -126,3 +126,15 @@ def test_every_verdict_goes_through_the_table():
     names = [r.name for r in quality.VERDICT_RULES]
     assert len(names) == len(set(names))
     assert {r.verdict for r in quality.VERDICT_RULES} == {"failed", "aborted", "degraded"}
+
+
+def test_an_fsi_image_of_nothing_is_degraded_by_its_snr(simulate, scene, rng):
+    """An fsi run whose object is out of view: its spectrum is no stronger than its noise."""
+    params = PlanParams(M=M, N=N, frames=200, steps=4, sampling="sequential", tracking=False)
+    run = simulate(params, scene(M, N, np.zeros((SIZE, SIZE))), x=4.0, y=4.0, dark=0.1)
+    run.buckets = run.buckets + rng.normal(0.0, 1e-3, run.buckets.size)
+    q = _figures(run.pipeline())
+    _strict_json(q)
+    assert q["image_snr_db"] < 3.0
+    v = quality.judge("success", "all frames acquired", q, [], "fsi")
+    assert v["verdict"] == "degraded" and v["verdict_reasons"][0].startswith("image SNR"), v
