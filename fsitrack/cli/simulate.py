@@ -88,11 +88,17 @@ def _sim_experiment(a, out: Path, progress: bool) -> dict:
                                       doc["methods"]["fsi"]["psnr_db"], ex.PAPER["tracking_rmse_px"])
         pipe = d["pipe"]
         truth = {"dx_px": acq["true_dx"], "dy_px": acq["true_dy"]}
+        last = doc["per_seed"][-1]
+        scores = last["methods"]["ours_wiener"]
         write_results(sub / "ours", pipe.image(), pipe.edges(), pipe.trajectory(), acq["t_frame"],
-                      {"snr_db": snr, "seed": doc["seeds"][-1],
-                       "tracking_rmse_px": doc["per_seed"][-1]["tracking_rmse_px"],
-                       "tracking_rmse_smoothed_px": doc["per_seed"][-1]["tracking_rmse_smoothed_px"]},
-                      truth=truth)
+                      {"run_id": f"simulated experiment 1, seed {doc['seeds'][-1]}, {snr:g} dB",
+                       "snr_db": snr, "seed": doc["seeds"][-1], "tracking": True,
+                       "tracking_rmse_px": last["tracking_rmse_px"],
+                       "tracking_rmse_smoothed_px": last["tracking_rmse_smoothed_px"],
+                       "image_origin_px": list(pipe.recon.window_origin(pipe.origin)),
+                       "image_scale": ex.PAPER_SCALE,
+                       "quality": {"psnr_db": scores["psnr_db"], "ssim": scores["ssim"]}},
+                      truth=truth, truth_image=d["truth"])
         write_json(sub / "summary.json", doc)
         if not a.json:
             print(ex.report_text(doc))

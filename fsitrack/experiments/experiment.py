@@ -51,6 +51,8 @@ PAPER = {
     "ours": {"psnr_db": 25.13, "ssim": 0.558, "time_s": 8e-3},
     "tracking_rmse_px": 0.5668,
 }
+#: The paper's object plane: 0.435 mm per FOV pixel (the scale bar of every simulated picture).
+PAPER_SCALE = {"mm_per_px": 0.435, "source": "the paper's object plane"}
 #: Noise draws of :func:`raw_tracking_study` (0.05 s each).
 STUDY_SEEDS = 40
 METHODS = ("fsi", "had_gi", "had_pgi", "had_pgi_reg", "ours", "ours_wiener")

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fsitrack.io.results import _plt
+from fsitrack.io.results import _plt, add_scale_bar
 
 
 def write_csv(path: Path, rows: list[dict]) -> Path:
@@ -57,6 +57,7 @@ def noise_figure(path: Path, res: dict) -> Path:
     and sample images at 30, 40, 50 and 60 dB (d), the paper's reconstruction and ours."""
     from fsitrack import metrics
 
+    from .experiment import PAPER_SCALE
     from .noise import SAMPLE_SNRS, TRAJECTORY_SNR
 
     plt = _plt()
@@ -116,6 +117,7 @@ def noise_figure(path: Path, res: dict) -> Path:
             a.set_xlabel("x (px)", fontsize=8)
             a.set_ylabel("y (px)", fontsize=8)
             a.tick_params(labelsize=7)
+            add_scale_bar(a, img.shape[1], PAPER_SCALE)
         if im is not None:
             fig.colorbar(im, ax=fig.axes[-len(picks):], shrink=0.9, label="reflectance")
     fig.suptitle("Noise robustness (paper Fig. 3): 43 x 43 object, 8194 frames, 3-step, grayscale patterns")
@@ -133,6 +135,8 @@ def experiment_panel(path: Path, truth: np.ndarray, images: dict, edges: np.ndar
     """
     from fsitrack import metrics
 
+    from .experiment import PAPER_SCALE
+
     plt = _plt()
     names = [("truth", "truth (initial position)"), ("fsi", "FSI"), ("had_gi", "Had_GI"),
              ("had_pgi", "Had_PGI"), ("had_pgi_reg", "Had_PGI_reg"), ("ours", "ours (plain iFFT)"),
@@ -147,6 +151,7 @@ def experiment_panel(path: Path, truth: np.ndarray, images: dict, edges: np.ndar
             img = truth if key == "truth" else metrics.affine_fit(images[key], truth)
             im = a.imshow(img, cmap="gray", vmin=lo, vmax=hi, extent=(0, truth.shape[1], truth.shape[0], 0))
             fig.colorbar(im, ax=a, fraction=0.046, pad=0.03, label="reflectance")
+        add_scale_bar(a, truth.shape[1], PAPER_SCALE)
         if box is not None:
             r, c = box
             a.add_patch(plt.Rectangle((c.start, r.start), c.stop - c.start, r.stop - r.start,
