@@ -94,7 +94,7 @@ def reconstruct_run(a) -> int:
     outdir, summary = reconstruct_stored(info.path, correct=not a.no_correction)
     out(a, {"run_id": a.run, "out": str(outdir), **summary},
         f"{summary['frames_reconstructed']} frames of run {a.run} reconstructed into {outdir}/ "
-        f"(results version {summary['results_version']})")
+        f"(results version {summary['results_version']})\n{verdict_sentence(summary)}")
     return EXIT_OK
 
 
