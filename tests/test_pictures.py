@@ -93,3 +93,19 @@ def test_trajectory_errors_against_the_truth_have_an_axis_each(tmp_path):
     results._trajectory_axes(axes, t, traj, truth)
     assert [ax.get_ylabel() for ax in axes] == ["dx (px)", "dy (px)", "dx error (px)", "dy error (px)"]
     plt.close(fig)
+
+
+def test_the_scale_comes_from_the_calibration_first(tmp_path):
+    from fsitrack.io.calibration import Calibration, image_scale, save_calibration
+
+    sim = {"state_dir": str(tmp_path), "calibration": {"path": None}, "optics": {"mm_per_px": 0.435},
+           "devices": {"dmd": {"kind": "sim"}, "daq": {"kind": "sim"}, "stage": {"kind": "sim"}},
+           "bench": {"stage_mapping": {"mm_per_px": 0.5}}}
+    assert image_scale(sim) == {"mm_per_px": 0.5, "source": "the simulated bench's optics"}
+    real = {**sim, "devices": {"dmd": {"kind": "real"}, "daq": {"kind": "real"}, "stage": {"kind": "real"}}}
+    assert image_scale(real) == {"mm_per_px": 0.435, "source": "nominal (optics.mm_per_px; not calibrated)"}
+    save_calibration(Calibration(px_per_mm=2.5, angle_deg=0.0, offset_px=(0.0, 0.0), residual_rms_px=0.1,
+                                 dark_v=0.0, dark_noise_v=0.0), tmp_path / "calibration.json")
+    for config in (sim, real):
+        scale = image_scale(config)
+        assert scale["mm_per_px"] == pytest.approx(0.4) and scale["source"].startswith("calibration ")
