@@ -18,15 +18,16 @@ from fsitrack.cli.common import (
     verdict_sentence,
 )
 
+RUNS_HEADER = ("run", "date (UTC)", "mode", "frames", "status", "verdict", "quality")
 
-def run_line(r: dict) -> str:
-    """One stored run: date (UTC start), mode, frames, status, verdict, then the figures that
-    judge it (tracking RMSE where there is a truth, tracking SNR, image SNR)."""
+
+def run_row(r: dict) -> tuple[str, ...]:
+    """One stored run: id, date (UTC start), mode, frames acquired, status, verdict, then the
+    figures that judge it (tracking RMSE where there is a truth, tracking SNR, image SNR)."""
     stop = r.get("stop") or {}
     q = stop.get("quality") or {}
     date = (r.get("start_time") or "?")[:19].replace("T", " ")
     frames = stop.get("frames_acquired", stop.get("frames"))
-    frames = "-" if frames is None else frames
     figs = []
     if q.get("tracking_rmse_px") is not None:
         figs.append(f"rmse {q['tracking_rmse_px']:.3g} px")
@@ -34,9 +35,16 @@ def run_line(r: dict) -> str:
         figs.append(f"track snr {q['tracking_snr']:.0f}")
     if q.get("image_snr_db") is not None:
         figs.append(f"image snr {q['image_snr_db']:.1f} dB")
-    verdict = stop.get("verdict") or ("-" if r.get("status") == "open" else "no verdict")
-    return (f"{r.get('run_id')}  {date}  {r.get('mode'):<7}  {frames:>6} frames  "
-            f"{r.get('status'):<9}  {verdict:<8}  {', '.join(figs)}").rstrip()
+    verdict = stop.get("verdict") or ("-" if r.get("status") == "open" else "none")
+    return (str(r.get("run_id")), date, str(r.get("mode")), "-" if frames is None else str(frames),
+            str(r.get("status")), verdict, ", ".join(figs))
+
+
+def runs_table(runs: list[dict]) -> str:
+    rows = [RUNS_HEADER, *(run_row(r) for r in runs)]
+    widths = [max(len(row[i]) for row in rows) for i in range(len(RUNS_HEADER))]
+    return "\n".join("  ".join(c.rjust(w) if i == 3 else c.ljust(w) for i, (c, w) in
+                               enumerate(zip(row, widths, strict=True))).rstrip() for row in rows)
 
 
 def cmd_runs(a) -> int:
@@ -47,9 +55,7 @@ def cmd_runs(a) -> int:
             runs = c.call("runs.list")
     except Exception:  # reading the store needs no daemon
         runs = [jsonable(r) for r in store(a).list_runs()]
-    head = "run id  date (UTC)  mode  frames  status  verdict  quality"
-    lines = [run_line(r) for r in runs]
-    out(a, runs, "\n".join([head, *lines]) if lines else "no runs")
+    out(a, runs, runs_table(runs) if runs else "no runs")
     return EXIT_OK
 
 

@@ -516,7 +516,7 @@ def test_runs_and_show_print_date_mode_frames_verdict_and_the_figures(tmp_path, 
     assert main(["runs", "--config", str(cfg)]) == 0
     line = next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith(run_id))
     date = RunStore(tmp_path / "state").get(run_id).start_time[:10]
-    assert date in line and "track" in line and "500 frames" in line and "degraded" in line, line
+    assert date in line and " track " in line and " 500 " in line and " degraded " in line, line
     assert "rmse" in line and "image snr" in line, line
     assert main(["show", run_id, "--config", str(cfg)]) == 0
     text = capsys.readouterr().out
