@@ -6,7 +6,45 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from fsitrack.cli.common import EXIT_FAILED, EXIT_OK, add_daemon_options, client, out, say, store
+from fsitrack.cli.common import (
+    EXIT_FAILED,
+    EXIT_OK,
+    add_daemon_options,
+    client,
+    out,
+    quality_lines,
+    say,
+    store,
+    verdict_sentence,
+)
+
+RUNS_HEADER = ("run", "date (UTC)", "mode", "frames", "status", "verdict", "quality")
+
+
+def run_row(r: dict) -> tuple[str, ...]:
+    """One stored run: id, date (UTC start), mode, frames acquired, status, verdict, then the
+    figures that judge it (tracking RMSE where there is a truth, tracking SNR, image SNR)."""
+    stop = r.get("stop") or {}
+    q = stop.get("quality") or {}
+    date = (r.get("start_time") or "?")[:19].replace("T", " ")
+    frames = stop.get("frames_acquired", stop.get("frames"))
+    figs = []
+    if q.get("tracking_rmse_px") is not None:
+        figs.append(f"rmse {q['tracking_rmse_px']:.3g} px")
+    if q.get("tracking_snr") is not None:
+        figs.append(f"track snr {q['tracking_snr']:.0f}")
+    if q.get("image_snr_db") is not None:
+        figs.append(f"image snr {q['image_snr_db']:.1f} dB")
+    verdict = stop.get("verdict") or ("-" if r.get("status") == "open" else "none")
+    return (str(r.get("run_id")), date, str(r.get("mode")), "-" if frames is None else str(frames),
+            str(r.get("status")), verdict, ", ".join(figs))
+
+
+def runs_table(runs: list[dict]) -> str:
+    rows = [RUNS_HEADER, *(run_row(r) for r in runs)]
+    widths = [max(len(row[i]) for row in rows) for i in range(len(RUNS_HEADER))]
+    return "\n".join("  ".join(c.rjust(w) if i == 3 else c.ljust(w) for i, (c, w) in
+                               enumerate(zip(row, widths, strict=True))).rstrip() for row in rows)
 
 
 def cmd_runs(a) -> int:
@@ -17,8 +55,7 @@ def cmd_runs(a) -> int:
             runs = c.call("runs.list")
     except Exception:  # reading the store needs no daemon
         runs = [jsonable(r) for r in store(a).list_runs()]
-    lines = [f"{r.get('run_id')}  {r.get('mode')}  {r.get('status')}" for r in runs]
-    out(a, runs, "\n".join(lines) if lines else "no runs")
+    out(a, runs, runs_table(runs) if runs else "no runs")
     return EXIT_OK
 
 
@@ -42,10 +79,15 @@ def cmd_show(a) -> int:
         traj = read_trajectory_csv(res / "trajectory.csv")
         truth = read_truth_file(Path(info.path) / TRUTH)
         n = traj["t_s"].size
-        shown = None if truth is None else {"dx_px": truth["dx_px"][:n], "dy_px": truth["dy_px"][:n]}
-        panel = render_panel(Path(a.out) if a.out else panel, img, edges, traj, traj["t_s"], summary, shown)
+        shown = None if truth is None or not summary.get("tracking", True) else \
+            {"dx_px": truth["dx_px"][:n], "dy_px": truth["dy_px"][:n]}
+        truth_img = np.load(res / "truth_image.npy") if (res / "truth_image.npy").exists() else None
+        panel = render_panel(Path(a.out) if a.out else panel, img, edges, traj, traj["t_s"], summary, shown,
+                             truth_img)
+    text = [f"{panel} (results version {version}: {res.name}/)", verdict_sentence(summary),
+            *quality_lines(summary.get("quality"))]
     out(a, {"panel": str(panel), "results_version": version, "results_dir": str(res), **summary},
-        f"{panel} (results version {version}: {res.name}/)")
+        "\n".join(text))
     return EXIT_OK
 
 
@@ -58,7 +100,7 @@ def reconstruct_run(a) -> int:
     outdir, summary = reconstruct_stored(info.path, correct=not a.no_correction)
     out(a, {"run_id": a.run, "out": str(outdir), **summary},
         f"{summary['frames_reconstructed']} frames of run {a.run} reconstructed into {outdir}/ "
-        f"(results version {summary['results_version']})")
+        f"(results version {summary['results_version']})\n{verdict_sentence(summary)}")
     return EXIT_OK
 
 
