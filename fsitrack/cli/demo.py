@@ -35,7 +35,6 @@ def run_demo(a) -> int:
     from fsitrack.daemon.logs import configure_logging
     from fsitrack.daemon.service import Service
     from fsitrack.io.runformat import newest_results
-    from fsitrack.sim.bench import Bench
 
     out = Path(a.out).resolve()
     state = out / "state"
@@ -60,7 +59,6 @@ def run_demo(a) -> int:
     if not daemon.ready.wait(120):
         say("fsitrack demo: the daemon did not become ready")
         return EXIT_FAILED
-    bench = Bench.from_config(cfg.to_bench_dict())
     if getattr(a, "view", False):
         from fsitrack.view.serve import ViewThread
 
