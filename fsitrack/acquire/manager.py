@@ -87,13 +87,18 @@ class RunManager:
         ``broadcast(event: dict)`` for subscribers (state changes, progress).
     snapshot_period_s : float
         Live snapshot period (>= 10 Hz by default).
+    calibration : callable, optional
+        ``calibration() -> dict``: the manifest's ``calibration`` section for a new run.
     """
 
     def __init__(self, open_rig: Callable[[], Any], store: Any, geometry: tuple[int, int, int],
                  cache_dir=None, broadcast: Callable[[dict], None] | None = None,
                  snapshot_period_s: float = 0.1, config_snapshot: dict | None = None,
-                 prepare_timeout_s: float = 120.0) -> None:
+                 prepare_timeout_s: float = 120.0,
+                 calibration: Callable[[], dict] | None = None) -> None:
         self.open_rig = open_rig
+        #: what the manifest records of the calibration a run uses (``calibration`` section)
+        self.calibration = calibration
         self.store = store
         self.geometry = geometry
         self.cache_dir = cache_dir
@@ -317,8 +322,11 @@ class RunManager:
             self.broadcast({"kind": "run_closed", **self.last_result})
 
     def _manifest(self, req: RunRequest) -> dict:
-        return {"request": req.model_dump(mode="json"), "config": self.config_snapshot,
-                "metadata": dict(req.metadata)}
+        doc = {"request": req.model_dump(mode="json"), "config": self.config_snapshot,
+               "metadata": dict(req.metadata)}
+        if self.calibration is not None:
+            doc["calibration"] = self.calibration()
+        return doc
 
     # ------------------------------------------------------------------ snapshots
     def _snapshots(self, stop: threading.Event) -> None:

@@ -217,6 +217,41 @@ class OpenRig:
 
 
 # ------------------------------------------------------------------ shared operations
+def device_identities(rig: OpenRig) -> dict:
+    """Each device's identity as its driver reports it, for the run's manifest: the DMD's
+    ``AlpDevInquire`` (serial, ALP version, DMD type), the DAQ's product type, serial and NI-DAQmx
+    version, the stage's ``device.id``, firmware, serial and microstep.  A device that cannot say
+    gets ``{"error": ...}``; this never raises (a run is not refused for its paperwork)."""
+    import dataclasses
+
+    def doc(obj: Any) -> dict:
+        d = dataclasses.asdict(obj) if dataclasses.is_dataclass(obj) else {"value": str(obj)}
+        for name in ("model", "serial_hex"):
+            v = getattr(type(obj), name, None)
+            if isinstance(v, property):
+                with contextlib.suppress(Exception):
+                    d[name] = getattr(obj, name)
+        return d
+
+    def ask(fn: Callable[[], Any]) -> dict:
+        try:
+            got = fn()
+        except Exception as e:
+            return {"error": f"{type(e).__name__}: {e}"}
+        return {"error": "the driver reports no identity"} if got is None else doc(got)
+
+    out = {"dmd": ask(lambda: getattr(rig.dmd, "info", None) or rig.dmd.identify()),
+           "daq": ask(rig.daq.identity) if callable(getattr(rig.daq, "identity", None))
+           else {"error": "the driver reports no identity"}}
+    if rig.stage is not None:
+        out["stage"] = ask(lambda: getattr(rig.stage, "identity", None))
+    for name, dev in (("dmd", rig.dmd), ("daq", rig.daq), ("stage", rig.stage)):
+        if dev is not None and name in out:
+            out[name]["driver"] = f"{type(dev).__module__}.{type(dev).__qualname__}"
+    out["simulated"] = rig.bench is not None
+    return out
+
+
 def quietly(fn: Callable[[], Any]) -> None:
     """Call ``fn`` and ignore what it raises: for stopping devices on the way out of a step that
     already failed (its own error is the one worth reporting)."""

@@ -37,7 +37,7 @@ import numpy as np
 import structlog
 
 from fsitrack.acquire.exit_rule import ExitRule
-from fsitrack.acquire.rig import OpenRig, quietly, show_and_read
+from fsitrack.acquire.rig import OpenRig, device_identities, quietly, show_and_read
 from fsitrack.acquire.states import ExitStatus, Mode, State
 from fsitrack.acquire.truth import stage_truth
 from fsitrack.config.request import RunRequest, StageProgram
@@ -267,6 +267,19 @@ class Run:
         rig.load_plan(self.plan, 0xFF, progress=lambda done, total: self.m.progress("upload", done, total))
         self.check_cancel()
         self.event("info", "pre-flight passed", **self.preflight(rig))
+        self.record_devices(rig)
+
+    def record_devices(self, rig: OpenRig) -> None:
+        """The devices' identities into manifest.json (``devices``).  A disk that refuses the
+        rewrite costs the manifest its section, never the run: the identities go into the events
+        instead (held and written once the disk takes them)."""
+        devices = device_identities(rig)
+        try:
+            self.writer.update_manifest(devices=devices)
+        except StorageError as e:
+            log.warning("run.manifest_devices_not_written", run_id=self.run_id, error=str(e))
+            self.event("warning", f"manifest.json: devices not recorded ({e}); they are in this event",
+                       devices=devices)
 
     def preflight(self, rig: OpenRig) -> dict:
         """Fail fast, before anything is recorded, with the reason.

@@ -23,8 +23,9 @@ from fsitrack.acquire.rigs import rig_factory, sim_faults
 from fsitrack.config import ServiceConfig
 from fsitrack.config.request import RunRequest
 from fsitrack.daemon.errors import to_rpc_error
-from fsitrack.daemon.rpc import Encoded
+from fsitrack.daemon.rpc import Encoded, resolve_gid
 from fsitrack.errors import FsitrackError, NoRun, RunIdError, RunNotFoundError
+from fsitrack.io.atomic import Share
 from fsitrack.io.jsonable import jsonable
 from fsitrack.store.store import RunStore
 
@@ -37,7 +38,8 @@ class Service:
     def __init__(self, cfg: ServiceConfig, *, cache_dir: Path | None = None) -> None:
         self.cfg = cfg
         self.state_dir = Path(cfg.state_dir).expanduser()
-        self.store = RunStore(self.state_dir)
+        self.store = RunStore(self.state_dir, share=_share_of(cfg))
+        self.store.share_dirs()
         self.recovered = self.store.recover_interrupted()
         self._broadcast = lambda event: None
         self._devices: dict[str, Any] = {}
@@ -58,6 +60,7 @@ class Service:
             (o.M, o.N, o.upsample), cache_dir=cache_dir or self.state_dir / "plans",
             broadcast=self._run_event,
             config_snapshot=jsonable(cfg.model_dump(mode="json")),
+            calibration=self.calibration_record,
         )
         self._factory = factory
         self._probe_lock = threading.Lock()
@@ -160,6 +163,22 @@ class Service:
                 out["why"] = f"calibration {path.name}: {type(e).__name__}: {e}"
         self._cal_cache = (key, out)
         return out
+
+    def calibration_record(self) -> dict:
+        """The manifest's ``calibration`` section: the file, its digest and values
+        (:func:`fsitrack.io.calibration.calibration_record`), and ``truth_mapping``, where a run's
+        stage truth (mm -> FOV px) comes from: the calibration on real optics, the simulated
+        bench's own mapping on simulated optics."""
+        from fsitrack.acquire.rigs import all_simulated
+        from fsitrack.io.calibration import calibration_path, calibration_record
+
+        doc = calibration_record(calibration_path(self.cfg))
+        if self.cfg.devices.dmd.kind == "sim":
+            doc["truth_mapping"] = "simulated bench" + (" (all devices simulated)" if all_simulated(self.cfg)
+                                                        else " (real stage)")
+        else:
+            doc["truth_mapping"] = "calibration" if doc.get("valid") else None
+        return doc
 
     def snapshot_stats(self) -> dict:
         """``computed``: snapshots the run manager computed (one reconstruction each);
@@ -295,6 +314,19 @@ def _snapshot_doc(snap, images: bool, encoding: str) -> dict:
         a = np.ascontiguousarray(getattr(snap, name), dtype="<f4")
         doc[name] = {"dtype": "<f4", "shape": list(a.shape), "b64": base64.b64encode(a.data).decode("ascii")}
     return doc
+
+
+def _share_of(cfg: ServiceConfig) -> Share:
+    """Run files 0640 and run directories 2750 in the socket's group (``[socket] group``; none:
+    the daemon's own group): whoever may command the rig reads its runs."""
+    group = cfg.socket.group
+    if group is None:
+        return Share()
+    try:
+        return Share(gid=resolve_gid(group))
+    except ValueError as e:  # the socket's bind refuses it too, naming the group
+        log.warning("runs keep the daemon's group: %s", e)
+        return Share()
 
 
 def _refuse_rig(reason: str | None):

@@ -126,3 +126,28 @@ def load_calibration(path) -> Calibration:
     except json.JSONDecodeError as e:
         raise CalibrationFileError(f"{path}: not JSON ({e})") from e
     return Calibration.from_json(doc, str(path))
+
+
+def calibration_record(path) -> dict:
+    """What a run's manifest records of the calibration it ran with (``calibration``): the file,
+    its SHA-256 and the values used (scale, angle, offset, dark level, when it was measured), or
+    ``present`` False and ``why``."""
+    import hashlib
+
+    path = Path(path)
+    doc: dict[str, Any] = {"path": str(path), "present": False}
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        return {**doc, "why": f"no calibration file {path.name} (`fsitrack calibrate` writes it)"}
+    except OSError as e:
+        return {**doc, "why": f"cannot read {path}: {e.strerror or e}"}
+    doc.update(present=True, sha256=hashlib.sha256(data).hexdigest(), bytes=len(data))
+    try:
+        cal = Calibration.from_json(json.loads(data), str(path))
+    except (CalibrationFileError, ValueError, UnicodeDecodeError) as e:
+        return {**doc, "valid": False, "why": str(e)}
+    doc.update(valid=True, time=cal.time, px_per_mm=cal.px_per_mm, mm_per_px=cal.mm_per_px,
+               angle_deg=cal.angle_deg, offset_px=list(cal.offset_px), residual_rms_px=cal.residual_rms_px,
+               dark_v=cal.dark_v, dark_noise_v=cal.dark_noise_v, config=cal.config, rigs=dict(cal.rigs))
+    return doc

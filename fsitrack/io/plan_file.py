@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from fsitrack.errors import BadInput
-from fsitrack.io.atomic import atomic_write
+from fsitrack.io.atomic import Share, atomic_write
 from fsitrack.plan import FrameLayout, Plan, PlanParams, build, content_digest
 
 ARRAY_KEYS = ("patterns", "sequence", "frame", "role", "kx", "ky", "phase")
@@ -27,8 +27,9 @@ class PlanFileError(BadInput):
     """A plan file is unreadable, incomplete or inconsistent; the message names what."""
 
 
-def save(plan: Plan, path: str | os.PathLike) -> Path:
-    """Write ``plan`` atomically and durably (:func:`fsitrack.io.atomic.atomic_write`)."""
+def save(plan: Plan, path: str | os.PathLike, share: Share | None = None, mode: int | None = None) -> Path:
+    """Write ``plan`` atomically and durably (:func:`fsitrack.io.atomic.atomic_write`, with
+    ``share``'s group and ``mode``)."""
     p = plan.params
     arrays = {
         "patterns": plan.patterns,
@@ -44,7 +45,7 @@ def save(plan: Plan, path: str | os.PathLike) -> Path:
         "tracking": np.bool_(p.tracking), "scan": np.str_(p.scan),
         "param_hash": np.str_(plan.param_hash), "content_sha256": np.str_(plan.content_sha256),
     }
-    return atomic_write(path, lambda f: np.savez(f, **arrays))
+    return atomic_write(path, lambda f: np.savez(f, **arrays), share=share, mode=mode)
 
 
 def load(path: str | os.PathLike, verify: bool = True) -> Plan:
@@ -121,13 +122,18 @@ def default_cache_dir() -> Path:
     return Path(base) / "fsitrack" / "plans"
 
 
+def cache_name(param_hash: str) -> str:
+    """The cache's file name for the plan of ``param_hash``."""
+    return f"plan-{param_hash}.npz"
+
+
 def load_or_build(params: PlanParams, cache_dir: str | os.PathLike | None = None) -> tuple[Plan, bool]:
     """The plan for ``params`` from the cache, built and stored on a miss.
 
     Returns ``(plan, hit)``.  A cached file that fails its checks is rebuilt.
     """
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    path = cache / f"plan-{params.param_hash()}.npz"
+    path = cache / cache_name(params.param_hash())
     if path.exists():
         try:
             # The zip container's CRC-32 still guards the cached bytes; the

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import atomic_write
+from .atomic import Share, atomic_write
 from .jsonable import json_default
 
 TRAJECTORY_HEADER = ("frame", "t_s", "x_px", "y_px", "dx_px", "dy_px")
@@ -33,14 +33,15 @@ def _plt():
     return plt
 
 
-def write_json(path: str | os.PathLike, doc: Mapping) -> Path:
-    """Write JSON atomically and durably (:func:`fsitrack.io.atomic.atomic_write`)."""
+def write_json(path: str | os.PathLike, doc: Mapping, share: Share | None = None) -> Path:
+    """Write JSON atomically and durably (:func:`fsitrack.io.atomic.atomic_write`; ``share``: the
+    mode and group a run's files get)."""
 
     def dump(f) -> None:
         json.dump(doc, f, indent=2, sort_keys=True, default=json_default)
         f.write("\n")
 
-    return atomic_write(path, dump, binary=False)
+    return atomic_write(path, dump, binary=False, share=share)
 
 
 
@@ -179,10 +180,17 @@ def write_results(
     t_s: np.ndarray,
     summary: Mapping,
     truth: Mapping[str, np.ndarray] | None = None,
+    share: Share | None = None,
 ) -> dict[str, Path]:
-    """Write every result file of a reconstruction into ``outdir``; returns their paths."""
+    """Write every result file of a reconstruction into ``outdir``; returns their paths.
+
+    ``share``: the directory and its files get its modes and group (a run's results, read by
+    the service's group), every file before ``summary.json``, which is written last."""
     out = Path(outdir)
-    out.mkdir(parents=True, exist_ok=True)
+    if share is not None:
+        share.mkdir(out, exist_ok=True)
+    else:
+        out.mkdir(parents=True, exist_ok=True)
     paths = {
         "image_npy": out / "image.npy",
         "edges_npy": out / "edges.npy",
@@ -200,5 +208,9 @@ def write_results(
     save_image_png(paths["edges_png"], edges, "Edges (Fourier-domain Sobel)", cmap="magma")
     save_trajectory_png(paths["trajectory_png"], t_s, traj, truth)
     render_panel(paths["panel_png"], image, edges, traj, t_s, summary, truth)
-    write_json(paths["summary_json"], {**summary, "files": {k: v.name for k, v in paths.items()}})
+    if share is not None:
+        for k, p in paths.items():
+            if k != "summary_json":
+                share.file(p)
+    write_json(paths["summary_json"], {**summary, "files": {k: v.name for k, v in paths.items()}}, share)
     return paths

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import json
 import logging
@@ -21,6 +22,7 @@ import numpy as np
 
 import fsitrack
 from fsitrack.errors import CorruptRunError, RunIdError, RunNotFoundError, StorageError
+from fsitrack.io.atomic import Share
 from fsitrack.io.jsonable import json_default
 from fsitrack.io.results import write_json
 from fsitrack.io.runformat import (
@@ -56,6 +58,7 @@ from fsitrack.io.runformat import (
     scan_records,
     validate_run_id,
 )
+from fsitrack.store.plans import PlanStore
 from fsitrack.store.space import free_bytes, require_free, space_needed
 from fsitrack.store.writer import (
     Durable,
@@ -74,14 +77,27 @@ log = logging.getLogger("fsitrack.store")
 class RunStore:
     """All runs under ``<state_dir>/runs``."""
 
-    def __init__(self, state_dir: str | os.PathLike) -> None:
+    def __init__(self, state_dir: str | os.PathLike, share: Share | None = None) -> None:
         self.state_dir = Path(state_dir).absolute()
         self.runs_dir = self.state_dir / "runs"
+        #: the modes and group of everything the store writes (docs/run-format.md, "Permissions")
+        self.share = share or Share()
+        #: each plan once, hard-linked into the runs (docs/run-format.md, "Plans")
+        self.plans = PlanStore(self.state_dir / "plans", self.share)
         self.runs_dir.mkdir(parents=True, exist_ok=True)
+        self._usage: tuple[float, dict] | None = None
         self._live: dict[str, RunWriter] = {}
         self._live_lock = threading.Lock()
         self.last_refusal: dict | None = None  # the last check_writable that failed, until one passes
         self._notes: list[str] = []  # what the store repaired, told in the next run's events
+
+    def share_dirs(self) -> None:
+        """The state directory, ``runs/`` and ``plans/`` in the share's group and modes (2750):
+        what the daemon does at start-up, so a group member reads every run (best effort)."""
+        for d in (self.state_dir, self.runs_dir):
+            self.share.dir(d)
+        with contextlib.suppress(OSError):
+            self.share.mkdir(self.plans.root, exist_ok=True)
 
     def _forget(self, run_id: str) -> None:
         with self._live_lock:
@@ -95,6 +111,7 @@ class RunStore:
             return
         try:
             self.runs_dir.mkdir(parents=True, exist_ok=True)
+            self.share.dir(self.runs_dir)
             _fsync_dir(self.runs_dir.parent)
         except OSError as e:
             raise StorageError.wrap(e, self.runs_dir, "re-creating the runs directory") from e
@@ -165,7 +182,76 @@ class RunStore:
         if problem is None and self.last_refusal is not None:
             problem = self.last_refusal["message"]
         return {"state_dir": str(self.state_dir), "free_mb": free, "ok": problem is None and not runs,
-                "problem": problem, "pending": runs, "last_refusal": self.last_refusal}
+                "problem": problem, "pending": runs, "last_refusal": self.last_refusal,
+                "disk": self.disk_usage()}
+
+    def disk_usage(self, max_age_s: float = 5.0) -> dict:
+        """What the runs and the stored plans take on disk, each file once (a plan linked into many
+        runs counts once): ``runs``, ``runs_mb`` (the run directories, their links to stored plans
+        not counted), ``plans``, ``plans_mb``, ``used_mb`` (the two), ``unshared_mb`` (what every
+        run's own copy of its plan would take), ``free_mb``.  Measured at most every ``max_age_s``
+        (``status`` is polled)."""
+        now = time.monotonic()
+        if self._usage is not None and now - self._usage[0] < max_age_s:
+            return self._usage[1]
+        seen: set[tuple[int, int]] = set()
+        plans_bytes = runs_bytes = names_bytes = 0
+        n_plans = 0
+        for x in self.plans.entries():
+            with contextlib.suppress(OSError):
+                st = os.stat(self.plans.path(x["digest"]))
+                seen.add((st.st_dev, st.st_ino))
+                plans_bytes += st.st_blocks * 512
+                n_plans += 1
+        n_runs = 0
+        for rid in self._ids():
+            n_runs += 1
+            for root, _dirs, files in os.walk(self.runs_dir / rid):
+                for name in files:
+                    try:
+                        st = os.lstat(os.path.join(root, name))
+                    except OSError:
+                        continue
+                    names_bytes += st.st_blocks * 512
+                    key = (st.st_dev, st.st_ino)
+                    if key not in seen:
+                        seen.add(key)
+                        runs_bytes += st.st_blocks * 512
+        try:
+            free = free_bytes(self.state_dir) / 1e6
+        except OSError:
+            free = None
+        doc = {"runs": n_runs, "runs_mb": runs_bytes / 1e6, "plans": n_plans, "plans_mb": plans_bytes / 1e6,
+               "used_mb": (runs_bytes + plans_bytes) / 1e6, "unshared_mb": names_bytes / 1e6, "free_mb": free}
+        self._usage = (now, doc)
+        return doc
+
+    def delete_run(self, run_id: str) -> dict:
+        """Delete a closed run's directory, then the stored plans no run links any more (a plan
+        another run still uses stays: its ``plan.npz`` is a name of the same file).  Refuses a
+        run a writer holds open.  Returns ``{"run_id", "plans_removed"}``."""
+        path = self.run_dir(run_id)
+        if not path.is_dir():
+            raise RunNotFoundError(f"no run {run_id!r} in {self.runs_dir}")
+        with self._live_lock:
+            live = run_id in self._live
+        if not live and (path / LOCK).exists():
+            fd = os.open(path / LOCK, os.O_RDONLY | os.O_CLOEXEC)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                live = True
+            finally:
+                os.close(fd)
+        if live:
+            raise StorageError(errno.EBUSY, "the run is open (a writer holds it)", path, "deleting the run")
+        try:
+            shutil.rmtree(path)
+            _fsync_dir(self.runs_dir)
+        except OSError as e:
+            raise StorageError.wrap(e, path, "deleting the run") from e
+        self._usage = None
+        return {"run_id": run_id, "plans_removed": self.plans.prune()}
 
     def run_dir(self, run_id: object) -> Path:
         """The directory of ``run_id``; raises :class:`RunIdError` for anything but a plain name
@@ -217,7 +303,7 @@ class RunStore:
             rid = run_id or self._new_id(mode, t)
             path = self.run_dir(rid)
             try:
-                os.mkdir(path)
+                self.share.mkdir(path)
                 break
             except FileExistsError:
                 if run_id is not None:
@@ -229,9 +315,10 @@ class RunStore:
         lock_fd = plan_fd = writer = None
         try:
             _fsync_dir(self.runs_dir)
-            lock_fd = os.open(path / LOCK, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+            lock_fd = os.open(path / LOCK, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, self.share.file_mode)
+            self.share.file(lock_fd)
             fcntl.flock(lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            plan_doc = _save_plan(plan, path) if plan is not None else None
+            plan_doc = _save_plan(plan, path, self.plans) if plan is not None else None
             if plan_doc is not None:  # kept open: a deleted run directory gets it back from here
                 plan_fd = os.open(path / PLAN, os.O_RDONLY | os.O_CLOEXEC)
             ppf = plan_doc["patterns_per_frame"] if plan_doc else None
@@ -249,7 +336,7 @@ class RunStore:
                            "record_header_bytes": RECORD_HEADER},
                 **caller,
             }
-            write_json(path / MANIFEST, doc)
+            write_json(path / MANIFEST, doc, self.share)
             writer = RunWriter(self, rid, path, doc, patterns_per_frame=ppf, lock_fd=lock_fd,
                                fsync_interval=fsync_interval, queue_size=queue_size,
                                max_record_samples=max_record_samples, on_fsync=on_fsync,
@@ -363,7 +450,7 @@ class RunStore:
                     continue
             lock_fd = None
             try:
-                lock_fd = os.open(path / LOCK, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+                lock_fd = os.open(path / LOCK, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, self.share.file_mode)
                 try:
                     fcntl.flock(lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
                 except BlockingIOError:
@@ -398,6 +485,6 @@ class RunStore:
             "last_fsync_time": None,
             "manifest_found": manifest is not None,
         }
-        write_json(path / STOP, stop)
+        write_json(path / STOP, stop, self.share)
         log.warning("run %s: %s, marked interrupted (%d samples, torn tail %d bytes)",
                     rid, RECOVERY_REASON, contiguous, scan.torn_tail_bytes)

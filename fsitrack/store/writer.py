@@ -48,10 +48,11 @@ import numpy as np
 
 from fsitrack.errors import QueueFullError, RunClosedError, SampleIndexError, StorageError
 from fsitrack.io import results as results_io
-from fsitrack.io.atomic import atomic_write
+from fsitrack.io.atomic import Share, atomic_write
 from fsitrack.io.jsonable import json_default
 from fsitrack.io.results import write_json
 from fsitrack.io.runformat import (
+    _RESERVED_MANIFEST_KEYS,
     _STOP_KEYS,
     BACKGROUND,
     EVENT_KINDS,
@@ -75,6 +76,7 @@ from fsitrack.io.runformat import (
 from fsitrack.store.space import raw_bytes_needed, require_free
 
 if TYPE_CHECKING:
+    from fsitrack.store.plans import PlanStore
     from fsitrack.store.store import RunStore
 
 log = logging.getLogger("fsitrack.store")
@@ -106,15 +108,15 @@ def _write_all(fd: int, data: bytes | memoryview) -> None:
 # --------------------------------------------------------------------------- writer
 
 
-def _save_plan(plan, run_dir: Path) -> dict:
-    """Write ``plan.npz`` durably; returns the manifest's ``plan`` section."""
-    from fsitrack.io import plan_file  # pulls in numba: only when there is a plan
-
-    plan_file.save(plan, run_dir / PLAN)
+def _save_plan(plan, run_dir: Path, plans: PlanStore) -> dict:
+    """``plan.npz``: a hard link to the plan's one stored copy (:mod:`fsitrack.store.plans`; a copy
+    across file systems), made durable; returns the manifest's ``plan`` section."""
+    how = plans.link_into(plan, run_dir / PLAN)
     _fsync_dir(run_dir)
     return {"params": dataclasses.asdict(plan.params), "param_hash": plan.param_hash,
             "content_sha256": plan.content_sha256, "length": int(plan.sequence.size),
-            "patterns_per_frame": int(plan.params.patterns_per_frame), "file": PLAN}
+            "patterns_per_frame": int(plan.params.patterns_per_frame), "file": PLAN,
+            "stored": os.path.relpath(how["stored"], run_dir.parent.parent), "linked": how["linked"]}
 
 
 @dataclass(frozen=True)
@@ -141,10 +143,12 @@ class _Sink:
     fills in the middle of a record, once freed, gets the rest of it and no torn record.
     """
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, share: Share) -> None:
         self.path = path
+        self.share = share
         # read + write: a deleted run directory is rebuilt by copying what this fd still holds
-        self.fd = os.open(path, os.O_RDWR | os.O_APPEND | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        self.fd = os.open(path, os.O_RDWR | os.O_APPEND | os.O_CREAT | os.O_CLOEXEC, share.file_mode)
+        share.file(self.fd)
         self.size = os.fstat(self.fd).st_size  # bytes known to be in the file
         self.dirty = False
         self.chunks: collections.deque[list] = collections.deque()  # [data, bytes done, count]
@@ -197,7 +201,7 @@ class _Sink:
     def replace_from_open_fd(self) -> None:
         """Re-create the file at its path with everything the (deleted) open file holds, and
         write to the new file from now on."""
-        self.fd = _copy_back(self.fd, self.path, os.O_RDWR | os.O_APPEND)
+        self.fd = _copy_back(self.fd, self.path, os.O_RDWR | os.O_APPEND, self.share)
         self.size = os.fstat(self.fd).st_size
 
     def close(self) -> None:
@@ -205,13 +209,14 @@ class _Sink:
             os.close(self.fd)
 
 
-def _copy_back(old_fd: int, path: Path, flags: int) -> int:
+def _copy_back(old_fd: int, path: Path, flags: int, share: Share, mode: int | None = None) -> int:
     """Copy what ``old_fd`` holds to a new file at ``path`` (temp file, fsync, rename); close
     ``old_fd`` and return the new file's fd (opened with ``flags``).  On an error the old fd
     stays open and valid, and the temp file is removed."""
     tmp = path.with_name(f".{path.name}.rebuild.tmp")
-    new = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o644)
+    new = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, share.file_mode)
     try:
+        share.file(new, mode)
         off = 0
         while chunk := os.pread(old_fd, 1 << 20, off):
             _write_all(new, chunk)
@@ -297,7 +302,7 @@ class RunWriter:
         self._close_deferred = False
         self._next_retry = 0.0
         self._durable = Durable(0, 0, 0, 0, 0.0)
-        self._sinks = {name: _Sink(path / fn) for name, fn in
+        self._sinks = {name: _Sink(path / fn, store.share) for name, fn in
                        ((SAMPLES, SAMPLES), (BACKGROUND, BACKGROUND), (STAGE, STAGE), (EVENTS, EVENTS))}
         self._seq = {SAMPLES: 0, BACKGROUND: 0}
         if self._sinks[STAGE].size == 0:
@@ -449,7 +454,7 @@ class RunWriter:
         every other file of the run; raises :class:`StorageError` while the disk refuses."""
         data = encode_truth(dict(truth))
         try:
-            atomic_write(self.path / TRUTH, lambda f: f.write(data))
+            atomic_write(self.path / TRUTH, lambda f: f.write(data), share=self.store.share)
         except OSError as e:
             raise StorageError.wrap(e, self.path / TRUTH, "writing truth.csv") from e
 
@@ -470,15 +475,32 @@ class RunWriter:
             if self.manifest.get("plan") is not None:
                 raise ValueError(f"run {self.run_id} already has a plan")
         try:
-            doc = _save_plan(plan, self.path)
+            doc = _save_plan(plan, self.path, self.store.plans)
             manifest = {**self.manifest, "plan": doc}
-            write_json(self.path / MANIFEST, manifest)
+            write_json(self.path / MANIFEST, manifest, self.store.share)
             plan_fd = os.open(self.path / PLAN, os.O_RDONLY | os.O_CLOEXEC)
         except OSError as e:
             raise StorageError.wrap(e, self.path / PLAN, "saving the plan") from e
         self.manifest = manifest
         self._ppf = doc["patterns_per_frame"]
         self._plan_fd = plan_fd
+
+    def update_manifest(self, **sections: Any) -> None:
+        """Add sections known only once the rig is open (``devices``, ``calibration``) to
+        ``manifest.json`` (rewritten atomically); raises :class:`StorageError` while the disk refuses."""
+        clash = sorted(set(sections) & set(_RESERVED_MANIFEST_KEYS))
+        if clash:
+            raise ValueError(f"manifest keys {clash} are filled in by the store")
+        manifest = {**self.manifest, **sections}
+        try:
+            json.dumps(manifest, default=json_default)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"manifest is not JSON-serialisable: {e}") from e
+        try:
+            write_json(self.path / MANIFEST, manifest, self.store.share)
+        except OSError as e:
+            raise StorageError.wrap(e, self.path / MANIFEST, "updating the manifest") from e
+        self.manifest = manifest
 
     def write_results(self, image: np.ndarray, edges: np.ndarray, traj: Mapping[str, np.ndarray],
                       t_s: np.ndarray, summary: Mapping,
@@ -490,7 +512,8 @@ class RunWriter:
         self.flush()
         outdir = self.path / RESULTS
         try:
-            paths = results_io.write_results(outdir, image, edges, traj, t_s, summary, truth)
+            paths = results_io.write_results(outdir, image, edges, traj, t_s, summary, truth,
+                                             share=self.store.share)
             for p in paths.values():
                 fd = os.open(p, os.O_RDONLY)
                 try:
@@ -725,19 +748,27 @@ class RunWriter:
         gone = [s for s in self._sinks.values() if s.deleted()]
         if not gone:
             return False
-        os.makedirs(self.path, exist_ok=True)
+        share = self.store.share
+        missing = []
+        p = self.path
+        while not p.exists() and p != p.parent:
+            missing.append(p)
+            p = p.parent
+        for d in reversed(missing):
+            share.mkdir(d, exist_ok=True)
         for s in gone:
             s.replace_from_open_fd()
         lock_gone = os.fstat(self._lock_fd).st_nlink == 0
         if lock_gone:
-            fd = os.open(self.path / LOCK, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+            fd = os.open(self.path / LOCK, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, share.file_mode)
+            share.file(fd)
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             os.close(self._lock_fd)
             self._lock_fd = fd
         if not (self.path / MANIFEST).exists():
-            write_json(self.path / MANIFEST, self.manifest)
+            write_json(self.path / MANIFEST, self.manifest, share)
         if self._plan_fd is not None and os.fstat(self._plan_fd).st_nlink == 0:
-            self._plan_fd = _copy_back(self._plan_fd, self.path / PLAN, os.O_RDONLY)
+            self._plan_fd = _copy_back(self._plan_fd, self.path / PLAN, os.O_RDONLY, share, 0o440)
         lost = [RESULTS + "/"] if self._results_written and not (self.path / RESULTS).exists() else []
         p = self.path
         while p != self.store.state_dir.parent and p != p.parent:  # the new entries, up to the state dir
@@ -785,7 +816,7 @@ class RunWriter:
             raise StorageError(errno_mod.ENOENT, "the run directory was deleted", self.path,
                                "writing stop.json")
         try:
-            write_json(self.path / STOP, stop)
+            write_json(self.path / STOP, stop, self.store.share)
         except OSError as e:  # named stop.json, not its temp file
             raise StorageError(e.errno, e.strerror or str(e), self.path / STOP, "writing stop.json") from e
 

@@ -134,10 +134,10 @@ def test_a_stop_json_that_cannot_be_written_is_retried_by_retry_pending(store, m
     real = writer.write_json
     refuse = [True]
 
-    def no_stop(path, doc):
+    def no_stop(path, doc, *share):
         if refuse[0] and path.name == "stop.json":
             raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(path))
-        return real(path, doc)
+        return real(path, doc, *share)
 
     monkeypatch.setattr(writer, "write_json", no_stop)
     w.close("stopped", "operator")
@@ -214,10 +214,10 @@ def test_held_memory_is_bounded_and_a_refused_block_is_said(store, monkeypatch):
 def test_a_run_that_cannot_be_created_leaves_no_directory(store, monkeypatch):
     real = store_mod.write_json
 
-    def no_manifest(path, doc):
+    def no_manifest(path, doc, *share):
         if path.name == "manifest.json":
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
-        return real(path, doc)
+        return real(path, doc, *share)
 
     monkeypatch.setattr(store_mod, "write_json", no_manifest)
     with pytest.raises(StorageError, match="ENOSPC"):
