@@ -28,6 +28,7 @@ __all__ = [
     "EXIT_NO_DAEMON",
     "EXIT_OK",
     "EXIT_USAGE",
+    "AccessDenied",
     "BadInput",
     "CalibrationError",
     "CalibrationFileError",
@@ -171,6 +172,25 @@ class StorageError(FsitrackError, OSError):
         if isinstance(e, OSError):
             return cls(e.errno, e.strerror or str(e), e.filename or filename, doing)
         return cls(None, f"{type(e).__name__}: {e}", filename, doing)
+
+
+class AccessDenied(FsitrackError, PermissionError):
+    """This account may not read or write a file a command needs: ``filename`` names it, the
+    message says what was being done and what would work (exit code 1)."""
+
+    def __init__(self, filename: str | os.PathLike, doing: str, hint: str = "") -> None:
+        PermissionError.__init__(self, errno_mod.EACCES, "permission denied", str(filename))
+        self.doing = doing
+        self.hint = hint
+
+    def __str__(self) -> str:
+        return f"permission denied: {self.filename} ({self.doing})" + (f"; {self.hint}" if self.hint else "")
+
+    @classmethod
+    def of(cls, e: PermissionError, doing: str, hint: str = "") -> AccessDenied:
+        if isinstance(e, AccessDenied):
+            return e
+        return cls(e.filename or "?", doing, hint)
 
 
 class QueueFullError(FsitrackError, RuntimeError):

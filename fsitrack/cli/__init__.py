@@ -52,6 +52,11 @@ def main(argv: list[str] | None = None) -> int:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
     except Exception as e:
+        from fsitrack.errors import AccessDenied, FsitrackError
+
+        if isinstance(e, PermissionError) and not isinstance(e, FsitrackError):  # a typed error, not a trace
+            e = AccessDenied.of(e, f"fsitrack {a.command}", "stored runs are read by the service's group "
+                                "(the config's [socket] group; `id` lists yours)")
         code = exit_code(e)
         if code == 1 and not _known(e):
             raise  # a bug: the traceback is worth seeing

@@ -101,6 +101,14 @@ def store(a):
     return RunStore(Path(config(a.config).state_dir).expanduser())
 
 
+def disk_line(d: dict) -> str:
+    """``status``'s and ``runs``' one line on disk use (each stored plan counted once) and free space."""
+    free = f"{d['free_mb'] / 1e3:.1f} GB free" if d.get("free_mb") is not None else "free space unknown"
+    saved = d["unshared_mb"] - d["runs_mb"]
+    return (f"disk: {d['used_mb']:.1f} MB for {d['runs']} runs ({d['plans']} plans stored once, "
+            f"{d['plans_mb']:.1f} MB; {saved:.1f} MB of plan copies saved), {free}")
+
+
 def add_daemon_options(sp, json_flag: bool = True) -> None:
     """``--config``, ``--socket`` and ``--json``: every command that talks to the daemon."""
     sp.add_argument("--config", type=Path, default=None,

@@ -16,6 +16,7 @@ from fsitrack.cli.common import (
     add_daemon_options,
     client,
     config,
+    disk_line,
     follow,
     out,
     print_json,
@@ -130,6 +131,9 @@ def cmd_status(a) -> int:
     if s.get("last_result"):
         lr = s["last_result"]
         text.append(f"last run {lr['run_id']}: {lr['status']} ({lr['reason']})")
+    disk = (s.get("storage") or {}).get("disk")
+    if disk:
+        text.append(disk_line(disk))
     out(a, s, "\n".join(text))
     return EXIT_OK
 

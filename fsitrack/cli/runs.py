@@ -1,25 +1,34 @@
 """Stored runs: ``runs``, ``show RUN``, ``reconstruct RUN``.  They read the run directories
-directly (no daemon needed), as any member of the service's group can."""
+directly (no daemon needed), as any member of the service's group can; ``reconstruct RUN``
+asks the daemon to write the new results (or writes them to ``--out``)."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
-from fsitrack.cli.common import EXIT_FAILED, EXIT_OK, add_daemon_options, client, out, say, store
+from fsitrack.cli.common import EXIT_FAILED, EXIT_OK, add_daemon_options, client, disk_line, out, say, store
+from fsitrack.errors import AccessDenied
 
 
 def cmd_runs(a) -> int:
     from fsitrack.io.jsonable import jsonable
 
+    disk = None
     try:
         with client(a) as c:
             runs = c.call("runs.list")
+            disk = ((c.call("status") or {}).get("storage") or {}).get("disk")
     except Exception:  # reading the store needs no daemon
-        runs = [jsonable(r) for r in store(a).list_runs()]
+        st = store(a)
+        runs = [jsonable(r) for r in st.list_runs()]
+        disk = st.disk_usage()
     lines = [f"{r.get('run_id')}  {r.get('mode')}  {r.get('status')}" for r in runs]
-    out(a, runs, "\n".join(lines) if lines else "no runs")
+    if disk:
+        lines.append(disk_line(disk))
+    out(a, runs, "\n".join(lines) if runs else "no runs")
     return EXIT_OK
+
 
 
 def cmd_show(a) -> int:
@@ -43,22 +52,43 @@ def cmd_show(a) -> int:
         truth = read_truth_file(Path(info.path) / TRUTH)
         n = traj["t_s"].size
         shown = None if truth is None else {"dx_px": truth["dx_px"][:n], "dy_px": truth["dy_px"][:n]}
-        panel = render_panel(Path(a.out) if a.out else panel, img, edges, traj, traj["t_s"], summary, shown)
+        try:
+            panel = render_panel(Path(a.out) if a.out else panel, img, edges, traj, traj["t_s"], summary,
+                                 shown)
+        except PermissionError as e:
+            raise AccessDenied.of(e, "drawing the panel", "the run is read-only for this account: "
+                                  "give --out FILE.png") from e
     out(a, {"panel": str(panel), "results_version": version, "results_dir": str(res), **summary},
         f"{panel} (results version {version}: {res.name}/)")
     return EXIT_OK
 
 
 def reconstruct_run(a) -> int:
-    """Rebuild a stored run's results from its raw data into a new results version beside the
-    older ones (works on interrupted runs)."""
+    """Rebuild a stored run's results from its raw data (works on interrupted runs): with ``--out``
+    into that directory, here; else into a new results version beside the older ones, written by
+    the daemon (``runs.reconstruct``: it owns the run directories, a group member only reads them),
+    or here when no daemon answers."""
+    from fsitrack.errors import DaemonNotRunning
     from fsitrack.io.offline import reconstruct_stored
 
-    info = store(a).get(a.run)
-    outdir, summary = reconstruct_stored(info.path, correct=not a.no_correction)
-    out(a, {"run_id": a.run, "out": str(outdir), **summary},
-        f"{summary['frames_reconstructed']} frames of run {a.run} reconstructed into {outdir}/ "
-        f"(results version {summary['results_version']})")
+    doc = None
+    if a.out is None:
+        try:
+            with client(a, timeout=None) as c:
+                doc = c.call("runs.reconstruct", run_id=a.run, correct=not a.no_correction)
+        except DaemonNotRunning:
+            pass
+    if doc is None:
+        info = store(a).get(a.run)
+        try:
+            outdir, summary = reconstruct_stored(info.path, correct=not a.no_correction, out=a.out)
+        except PermissionError as e:
+            raise AccessDenied.of(e, "writing the results", "start the daemon (it writes into runs) or "
+                                  "give --out DIR") from e
+        doc = {"run_id": a.run, "out": str(outdir), **summary}
+    version = doc.get("results_version")
+    out(a, doc, f"{doc['frames_reconstructed']} frames of run {a.run} reconstructed into {doc['out']}/"
+        + (f" (results version {version})" if version is not None else ""))
     return EXIT_OK
 
 

@@ -24,7 +24,7 @@ from fsitrack.config import ServiceConfig
 from fsitrack.config.request import RunRequest
 from fsitrack.daemon.errors import to_rpc_error
 from fsitrack.daemon.rpc import Encoded, resolve_gid
-from fsitrack.errors import FsitrackError, NoRun, RunIdError, RunNotFoundError
+from fsitrack.errors import FsitrackError, NoRun, RunIdError, RunNotFoundError, StorageError
 from fsitrack.io.atomic import Share
 from fsitrack.io.jsonable import jsonable
 from fsitrack.store.store import RunStore
@@ -69,6 +69,9 @@ class Service:
         self._snap_cache: tuple[Any, dict[tuple[bool, str], Encoded]] = (None, {})
         self._snap_stats = {"snapshots": 0, "encodes": 0, "served": 0}
         self._cal_cache: tuple[tuple[str, int | None], dict] | None = None
+        #: a run and a calibration never hold the rig at once (a real device admits one owner)
+        self._rig_lock = threading.Lock()
+        self._calibrating = False
 
     # --- daemon hooks ---------------------------------------------------
     def set_broadcast(self, fn) -> None:
@@ -80,15 +83,16 @@ class Service:
         self._broadcast(event)
 
     def extra_methods(self) -> dict:
-        return {"sim.fault": self.sim_fault}
+        return {"sim.fault": self.sim_fault, "runs.reconstruct": self.runs_reconstruct,
+                "calibrate": self.calibrate}
 
     def probe(self) -> dict:
         """Open each device once and say what answered (never raises).
 
         While a run holds the rig the devices are not opened a second time (a real DMD, DAQ or
         serial port admits one owner): the last probe's answer is returned, marked ``in_use_by``."""
-        if self.manager.state.value != "idle":
-            run_id = self.manager.run_id
+        if self.manager.state.value != "idle" or self._calibrating:
+            run_id = self.manager.run_id if not self._calibrating else "calibrate"
             return {k: {**v, "in_use_by": run_id} for k, v in self._devices.items()}
         with self._probe_lock:
             kinds = {k: getattr(self.cfg.devices, k).kind for k in ("dmd", "daq", "stage")}
@@ -197,13 +201,17 @@ class Service:
         return RunRequest.merged(self.cfg.run_defaults.request_base(), params)
 
     def run_start(self, params: dict) -> dict:
-        from fsitrack.daemon.rpc import DEVICE_UNAVAILABLE, RpcError
+        from fsitrack.daemon.rpc import DEVICE_UNAVAILABLE, RUN_IN_PROGRESS, RpcError
 
         if self._factory is None:
             raise RpcError(DEVICE_UNAVAILABLE, self._rig_error, {"device": "rig"})
         try:
             req = self.request_from(dict(params or {}))
-            run_id = self.manager.start(req)
+            with self._rig_lock:
+                if self._calibrating:
+                    raise RpcError(RUN_IN_PROGRESS, "a calibration holds the rig; start the run once it ends",
+                                   {"run_id": None, "calibrating": True})
+                run_id = self.manager.start(req)
         except FsitrackError as e:
             raise to_rpc_error(e) from e
         return {"run_id": run_id, "mode": req.mode, "frames": req.frames}
@@ -232,6 +240,93 @@ class Service:
         except (RunNotFoundError, RunIdError) as e:  # a malformed id names no run either
             raise RpcError(NOT_FOUND, str(e), {"run_id": run_id}) from e
         return jsonable(info)
+
+    def calibrate(self, range_mm: list | None = None, positions: int = 8, frames: int = 4,
+                  dark_patterns: int = 2000, min_snr: float = 5.0) -> dict:
+        """``calibrate``: measure stage mm -> FOV px and the dark level on the daemon's own rig
+        (:func:`fsitrack.acquire.calibrate.calibrate`) and store it where the config says
+        (``calibration.path``, else ``<state_dir>/calibration.json``, 0640 in the group); the
+        daemon holds the devices, so ``fsitrack calibrate`` asks it rather than open them a
+        second time.  Refused while a run holds the rig, and a run while it calibrates."""
+        import math
+
+        from fsitrack.acquire.calibrate import calibrate
+        from fsitrack.daemon.rpc import DEVICE_UNAVAILABLE, RUN_IN_PROGRESS, InvalidParams, RpcError
+        from fsitrack.drivers.errors import DeviceError
+        from fsitrack.errors import MeasurementError
+        from fsitrack.io.calibration import calibration_path, save_calibration
+
+        if self._factory is None:
+            raise RpcError(DEVICE_UNAVAILABLE, self._rig_error, {"device": "rig"})
+        def number(v) -> bool:
+            return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+        if range_mm is not None and not (isinstance(range_mm, list | tuple) and len(range_mm) == 2
+                                         and all(number(v) for v in range_mm)):
+            raise InvalidParams("calibrate: range_mm must be [a, b] in mm", param="range_mm")
+        for name, v in (("positions", positions), ("frames", frames), ("dark_patterns", dark_patterns)):
+            if not isinstance(v, int) or isinstance(v, bool):
+                raise InvalidParams(f"calibrate: {name} must be a whole number", param=name)
+        if not number(min_snr):
+            raise InvalidParams("calibrate: min_snr must be a number", param="min_snr")
+        with self._rig_lock:
+            if self.manager.state.value != "idle":
+                raise RpcError(RUN_IN_PROGRESS, f"run {self.manager.run_id} holds the rig; calibrate once "
+                               "it ends", {"run_id": self.manager.run_id})
+            if self._calibrating:
+                raise RpcError(RUN_IN_PROGRESS, "a calibration is already in progress", {"run_id": None})
+            self._calibrating = True
+        log.info("calibrate: started (range %s mm, %d positions)", range_mm, positions)
+        try:
+            cal = calibrate(self.cfg, range_mm=tuple(range_mm) if range_mm is not None else None,
+                            positions=positions, frames=frames, dark_patterns=dark_patterns,
+                            min_snr=float(min_snr), config_name="daemon", open_rig=self._factory,
+                            progress=lambda what: self._broadcast({"kind": "progress", "what": "calibrate",
+                                                                   "step": what}))
+            path = save_calibration(cal, calibration_path(self.cfg), share=self.store.share)
+        except ValueError as e:
+            raise InvalidParams(f"calibrate: {e}") from e
+        except DeviceError as e:
+            raise to_rpc_error(e) from e
+        except MeasurementError as e:  # a calibration that could not be measured: why, and where
+            raise RpcError(DEVICE_UNAVAILABLE, str(e), {"device": e.device or "rig"}) from e
+        except OSError as e:
+            raise to_rpc_error(StorageError.wrap(e, calibration_path(self.cfg), "writing the calibration")) \
+                from e
+        finally:
+            self._calibrating = False
+        self._cal_cache = None
+        log.info("calibrate: stored in %s (%.5f mm/px)", path, cal.mm_per_px)
+        return jsonable({**cal.to_json(), "path": str(path)})
+
+    def runs_reconstruct(self, run_id: str, correct: bool = True) -> dict:
+        """``runs.reconstruct``: rebuild a stored run's results from its raw data into a new results
+        version inside the run, written by the daemon (the run directory's owner), in the group's
+        modes: what ``fsitrack reconstruct RUN`` asks, since a group member reads runs but may not
+        write into them.  The run in progress is refused (its results are still to come)."""
+        from fsitrack.daemon.rpc import NOT_FOUND, RUN_IN_PROGRESS, InvalidParams, RpcError
+        from fsitrack.io.offline import reconstruct_stored
+
+        if not isinstance(correct, bool):
+            raise InvalidParams("runs.reconstruct: correct must be true or false", param="correct")
+        try:
+            info = self.store.get(run_id)
+        except (RunNotFoundError, RunIdError) as e:
+            raise RpcError(NOT_FOUND, str(e), {"run_id": run_id}) from e
+        if info.run_id == self.manager.run_id and self.manager.state.value != "idle":
+            raise RpcError(RUN_IN_PROGRESS, f"run {run_id} is in progress: reconstruct it once it ends",
+                           {"run_id": run_id})
+        try:
+            outdir, summary = reconstruct_stored(info.path, correct=correct, share=self.store.share)
+        except OSError as e:  # a disk that refuses: the storage error, naming the directory
+            raise to_rpc_error(StorageError.wrap(e, info.path, "writing the results")) from e
+        except FsitrackError as e:
+            err = to_rpc_error(e)
+            if err is None:
+                raise
+            raise err from e
+        log.info("run %s reconstructed into %s", run_id, outdir)
+        return jsonable({"run_id": run_id, "out": str(outdir), **summary})
 
     def snapshot(self, images: bool = False, encoding: str = "json") -> Encoded:
         """The live snapshot (``Snapshot.to_json``), encoded once per snapshot and variant and

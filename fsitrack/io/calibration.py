@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from fsitrack.errors import CalibrationFileError
+from fsitrack.io.atomic import Share
 from fsitrack.io.results import write_json
 
 FORMAT = "fsitrack-calibration"
@@ -99,11 +100,11 @@ def calibration_path(cfg) -> Path:
     return Path(cfg.state_dir).expanduser() / "calibration.json"
 
 
-def save_calibration(cal: Calibration, path) -> Path:
-    """Write atomically (a reader never sees half a file)."""
+def save_calibration(cal: Calibration, path, share: Share | None = None) -> Path:
+    """Write atomically (a reader never sees half a file); ``share``: its mode and group."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    return write_json(path, cal.to_json())
+    return write_json(path, cal.to_json(), share)
 
 
 def load_calibration(path) -> Calibration:

@@ -19,6 +19,7 @@ from fsitrack.pipeline import FramePipeline
 from fsitrack.plan import FrameLayout, Plan
 
 from . import plan_file
+from .atomic import Share
 from .results import write_results
 
 
@@ -226,14 +227,16 @@ def reconstruct_files(
 
 
 def reconstruct_stored(run_dir: str | os.PathLike, *, correct: bool = True,
-                       pattern_rate_hz: float | None = None) -> tuple[Path, dict]:
+                       pattern_rate_hz: float | None = None, out: str | os.PathLike | None = None,
+                       share: Share | None = None) -> tuple[Path, dict]:
     """Rebuild a stored run's results from its raw data into a new results version
     (:func:`~fsitrack.io.runformat.next_results_dir`: never over an older one).
 
     Reads what the live run used: ``plan.npz``, the samples (up to damage), the background,
     ``truth.csv``, the monitor exit frame from ``stop.json`` and the pattern rate from the
     manifest's config.  Works on interrupted runs (no ``stop.json``).  Returns the new
-    directory and its summary.
+    directory and its summary.  ``out``: write there instead (``results_version`` None), for a
+    reader who may not write into the run; ``share``: the modes and group of the files.
     """
     from fsitrack.io import runformat as rf
 
@@ -250,10 +253,13 @@ def reconstruct_stored(run_dir: str | os.PathLike, *, correct: bool = True,
     if pattern_rate_hz is None:
         pattern_rate_hz = float(((manifest.get("config") or {}).get("optics") or {}).get("pattern_rate_hz")
                                 or 20_000.0)
-    version, out = rf.next_results_dir(run_dir)
+    if out is None:  # a new results version in the run directory (the daemon's, or the owner's)
+        version, out = rf.next_results_dir(run_dir)
+    else:  # where the user says (a group member may read the run but not write into it)
+        version, out = None, Path(out)
     summary = {"run_id": manifest.get("run_id", run_dir.name), "results_version": version,
                "frames_acquired": stop.get("frames_acquired"), "exit_frame": stop.get("exit_frame")}
-    doc = reconstruct(plan, samples, functools.partial(write_results, out), bg,
+    doc = reconstruct(plan, samples, functools.partial(write_results, out, share=share), bg,
                       pattern_rate_hz=pattern_rate_hz, correct=correct, frames=stop.get("exit_frame"),
                       truth=rf.read_truth_file(run_dir / rf.TRUTH), summary=summary)
     return out, doc

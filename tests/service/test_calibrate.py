@@ -44,10 +44,12 @@ def write_config(tmp_path: Path, d: dict, name: str = "cal.toml") -> Path:
     return path
 
 
-def parse(argv: list[str]) -> argparse.Namespace:
+def parse(argv: list[str], local: bool = True) -> argparse.Namespace:
+    """``fsitrack calibrate ARGV``, measuring here (``--local``: no daemon runs in these tests)
+    unless ``local`` is False."""
     parser = argparse.ArgumentParser(prog="fsitrack")
     add_calibrate_parser(parser.add_subparsers(dest="command", required=True))
-    return parser.parse_args(["calibrate", *argv])
+    return parser.parse_args(["calibrate", *(["--local"] if local else []), *argv])
 
 
 def bench_of(d: dict):
@@ -175,6 +177,41 @@ def test_bad_config_is_exit_2_naming_the_file(tmp_path, capsys):
     path.write_text("[optics]\nM = 'wide'\n", encoding="utf-8")
     assert cmd_calibrate(parse(["--config", str(path)])) == 2
     assert str(path) in capsys.readouterr().err
+
+
+def test_calibrate_runs_in_the_daemon_which_stores_it(tmp_path, capsys):
+    """Before: `fsitrack calibrate` opened the rig itself, which on a real rig collides with the
+    daemon holding the devices (and a group member could not write calibration.json)."""
+    import stat
+
+    from harness import DaemonProcess
+
+    d = config_dict(tmp_path)
+    path = write_config(tmp_path, d)
+    lo, hi = in_view_range((1.0, 0.0))
+    daemon = DaemonProcess(path)
+    try:
+        rc = cmd_calibrate(parse(["--config", str(path), "--range", f"{lo}:{hi}", "--json"], local=False))
+        out, err = capsys.readouterr()
+        assert rc == 0, err
+        doc = json.loads(out.strip().splitlines()[-1])
+        stored = tmp_path / "state" / "calibration.json"
+        assert doc["path"] == str(stored) and stored.is_file()
+        assert stat.S_IMODE(stored.stat().st_mode) == 0o640  # the group reads it
+        assert load_calibration(stored).config == "daemon"
+        check_against_bench(load_calibration(stored), d, (1.0, 0.0))
+        assert daemon.call("status")["calibration"]["mm_per_px"] == pytest.approx(doc["mm_per_px"])
+        # --local beside a daemon that holds the devices is refused, naming why
+        assert cmd_calibrate(parse(["--config", str(path), "--range", f"{lo}:{hi}"])) == 2
+        assert "drop --local" in capsys.readouterr().err
+    finally:
+        daemon.stop()
+
+
+def test_calibrate_without_a_daemon_says_how_to_measure_here(tmp_path, capsys):
+    path = write_config(tmp_path, config_dict(tmp_path))
+    assert cmd_calibrate(parse(["--config", str(path), "--range", "1:2"], local=False)) == 3
+    assert "--local" in capsys.readouterr().err
 
 
 def test_fit_recovers_a_known_mapping_exactly():
