@@ -58,20 +58,28 @@ def daemon_env(cfg: Path) -> dict:
     return dict(os.environ, PYTHONUNBUFFERED="1", FSITRACK_CACHE_DIR=str(cfg.parent / "cache"))
 
 
+def as_account(user: tuple[int, int], groups: list[int] | None = None) -> list[str]:
+    """The ``setpriv`` prefix running a command as ``(uid, gid)`` with exactly ``groups`` as its
+    supplementary groups (none by default)."""
+    grp = f"--groups={','.join(map(str, groups))}" if groups else "--clear-groups"
+    return ["setpriv", f"--reuid={user[0]}", f"--regid={user[1]}", grp]
+
+
 class DaemonProcess:
     """``fsitrack daemon --config cfg`` as a child process; its state is under ``cfg.parent / "state"``.
 
     ``socket``: where the config puts the control socket, when not ``state/control.sock``;
-    ``user``: ``(uid, gid)`` to run the daemon as (no supplementary groups), e.g. to make file
-    modes count when the tests run as root; ``env``: extra environment variables."""
+    ``user``: ``(uid, gid)`` to run the daemon as (no supplementary groups but ``groups``), e.g.
+    to make file modes count when the tests run as root; ``env``: extra environment variables."""
 
     def __init__(self, cfg: Path, wait: float = WAIT, *, socket: Path | None = None,
-                 user: tuple[int, int] | None = None, env: dict[str, str] | None = None) -> None:
+                 user: tuple[int, int] | None = None, env: dict[str, str] | None = None,
+                 groups: list[int] | None = None) -> None:
         self.cfg = cfg
         self.wait = wait
         self.log = open(cfg.parent / "daemon.log", "ab")
         # setpriv, not Popen(user=...): the latter's exec of this venv's interpreter is refused here
-        as_user = ["setpriv", f"--reuid={user[0]}", f"--regid={user[1]}", "--clear-groups"] if user else []
+        as_user = as_account(user, groups) if user else []
         self.proc = subprocess.Popen([*as_user, *FSITRACK, "daemon", "--config", str(cfg)], stdout=self.log,
                                      stderr=subprocess.STDOUT, env={**daemon_env(cfg), **(env or {})})
         self.socket = socket or cfg.parent / "state" / "control.sock"

@@ -59,6 +59,8 @@ def test_unit_has_the_required_settings():
         ("Type", "notify"), ("NotifyAccess", "main"), ("WatchdogSec", "10"), ("Restart", "on-failure"),
         ("TimeoutStopSec", "30"), ("User", "fsitrack"), ("Group", "fsitrack"),
         ("StateDirectory", "fsitrack"), ("RuntimeDirectory", "fsitrack"), ("RuntimeDirectoryMode", "0750"),
+        # setgid: every run directory the daemon makes inherits the group, whose members read runs
+        ("StateDirectoryMode", "2750"),
         ("ProtectSystem", "strict"), ("ProtectHome", "yes"), ("PrivateTmp", "yes"),
         ("NoNewPrivileges", "yes"), ("CapabilityBoundingSet", ""),
         ("RestrictAddressFamilies", "AF_UNIX AF_NETLINK"), ("DevicePolicy", "closed"),
@@ -121,9 +123,9 @@ def test_tmpfiles_creates_config_and_runs_dirs(tmp_path):
     assert r.returncode == 0, r.stderr
     gid = int(next(line.split(":")[2] for line in (tmp_path / "etc/group").read_text().splitlines()
                    if line.startswith("fsitrack:")))
-    for rel, uid_is_root in (("etc/fsitrack", True), ("var/lib/fsitrack/runs", False)):
+    for rel, uid_is_root, mode in (("etc/fsitrack", True, 0o750), ("var/lib/fsitrack/runs", False, 0o2750)):
         st = (tmp_path / rel).stat()
-        assert (st.st_mode & 0o777, st.st_gid) == (0o750, gid), rel
+        assert (st.st_mode & 0o7777, st.st_gid) == (mode, gid), rel
         assert (st.st_uid == 0) == uid_is_root, rel
 
 
