@@ -105,7 +105,8 @@ def disk_line(d: dict) -> str:
     """``status``'s and ``runs``' one line on disk use (each stored plan counted once) and free space."""
     free = f"{d['free_mb'] / 1e3:.1f} GB free" if d.get("free_mb") is not None else "free space unknown"
     saved = d["unshared_mb"] - d["runs_mb"]
-    return (f"disk: {d['used_mb']:.1f} MB for {d['runs']} runs ({d['plans']} plans stored once, "
+    runs, plans = (f"{n} {w}{'' if n == 1 else 's'}" for n, w in ((d["runs"], "run"), (d["plans"], "plan")))
+    return (f"disk: {d['used_mb']:.1f} MB for {runs} ({plans} stored once, "
             f"{d['plans_mb']:.1f} MB; {saved:.1f} MB of plan copies saved), {free}")
 
 

@@ -23,12 +23,31 @@ from collections.abc import Iterator
 from typing import Any
 
 from fsitrack.daemon.protocol import DEFAULT_SOCKET_PATH, NOTIFICATION_METHOD, RpcError
-from fsitrack.errors import DaemonNotRunning
+from fsitrack.errors import AccessDenied, DaemonNotRunning
 
 __all__ = ["Client", "DaemonNotRunning", "RpcError"]
 
 START_HINT = ("start it with `sudo systemctl start fsitrack` "
               "(or run `fsitrack daemon --config FILE` in a terminal)")
+
+
+def _group_of(path: str) -> str:
+    """The name of the group owning ``path`` (the socket's: the service's group), or its
+    directory's when the socket itself cannot be seen."""
+    import grp
+
+    for p in (path, os.path.dirname(path)):
+        try:
+            gid = os.stat(p).st_gid
+            break
+        except OSError:
+            continue
+    else:
+        return "fsitrack"
+    try:
+        return grp.getgrgid(gid).gr_name
+    except KeyError:
+        return str(gid)
 
 
 class Client:
@@ -50,9 +69,11 @@ class Client:
                 f"the fsitrack daemon is not running ({why} at {self.socket_path}); {START_HINT}") from None
         except PermissionError:
             self._sock.close()
-            raise PermissionError(
-                f"permission denied on {self.socket_path}: the daemon's socket is for group 'fsitrack'; "
-                "add yourself with `sudo usermod -aG fsitrack $USER` and log in again") from None
+            group = _group_of(self.socket_path)
+            raise AccessDenied(
+                self.socket_path, "connecting to the daemon",
+                f"the daemon's socket is for group '{group}': add yourself with "
+                f"`sudo usermod -aG {group} $USER` and log in again") from None
         except BaseException:
             self._sock.close()
             raise

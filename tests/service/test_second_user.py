@@ -132,7 +132,12 @@ def test_a_group_member_works_with_a_daemon_run_by_another_account(lab):
 
     # the same account outside the group: refused by the socket, and by the run's modes
     outsider = [lab["member"][1]]
-    r = as_member(lab, "status", groups=outsider, check=False)
-    assert r.returncode != 0
     r = as_member(lab, "show", run_id, groups=outsider, check=False)
     assert r.returncode == 1 and "permission denied" in r.stderr, r.stderr
+    r = as_member(lab, "status", groups=outsider, check=False)
+    assert r.returncode == 1 and f"group '{GROUP}'" in r.stderr, r.stderr
+
+    # no daemon to write into the run: the member is told why, and what works
+    lab["daemon"].stop()
+    r = as_member(lab, "reconstruct", run_id, check=False)
+    assert r.returncode == 1 and "permission denied" in r.stderr and "--out" in r.stderr, r.stderr
