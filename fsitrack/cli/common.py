@@ -103,6 +103,8 @@ def store(a):
 
 def disk_line(d: dict) -> str:
     """``status``'s and ``runs``' one line on disk use (each stored plan counted once) and free space."""
+    if "error" in d:
+        return f"disk: use not measured ({d['error']})"
     free = f"{d['free_mb'] / 1e3:.1f} GB free" if d.get("free_mb") is not None else "free space unknown"
     saved = d["unshared_mb"] - d["runs_mb"]
     runs, plans = (f"{n} {w}{'' if n == 1 else 's'}" for n, w in ((d["runs"], "run"), (d["plans"], "plan")))

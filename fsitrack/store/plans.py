@@ -103,7 +103,7 @@ class PlanStore:
         out = []
         try:
             names = sorted(os.listdir(self.root))
-        except FileNotFoundError:
+        except OSError:  # missing (never stored a plan) or unreadable: nothing to count
             return []
         for name in names:
             if not name.endswith(".npz") or not _DIGEST_RE.fullmatch(name[:-4]):

@@ -194,6 +194,14 @@ class RunStore:
         now = time.monotonic()
         if self._usage is not None and now - self._usage[0] < max_age_s:
             return self._usage[1]
+        try:
+            doc = self._measure_usage()
+        except OSError as e:  # status never breaks on it: the figure is missing, and why
+            doc = {"error": f"{type(e).__name__}: {e}"}
+        self._usage = (now, doc)
+        return doc
+
+    def _measure_usage(self) -> dict:
         seen: set[tuple[int, int]] = set()
         plans_bytes = runs_bytes = names_bytes = 0
         n_plans = 0
@@ -204,7 +212,7 @@ class RunStore:
                 plans_bytes += st.st_blocks * 512
                 n_plans += 1
         n_runs = 0
-        for rid in self._ids():
+        for rid in self._ids():  # a listing the disk refuses is the caller's OSError
             n_runs += 1
             for root, _dirs, files in os.walk(self.runs_dir / rid):
                 for name in files:
@@ -221,10 +229,9 @@ class RunStore:
             free = free_bytes(self.state_dir) / 1e6
         except OSError:
             free = None
-        doc = {"runs": n_runs, "runs_mb": runs_bytes / 1e6, "plans": n_plans, "plans_mb": plans_bytes / 1e6,
-               "used_mb": (runs_bytes + plans_bytes) / 1e6, "unshared_mb": names_bytes / 1e6, "free_mb": free}
-        self._usage = (now, doc)
-        return doc
+        return {"runs": n_runs, "runs_mb": runs_bytes / 1e6, "plans": n_plans,
+                "plans_mb": plans_bytes / 1e6, "used_mb": (runs_bytes + plans_bytes) / 1e6,
+                "unshared_mb": names_bytes / 1e6, "free_mb": free}
 
     def delete_run(self, run_id: str) -> dict:
         """Delete a closed run's directory, then the stored plans no run links any more (a plan

@@ -226,3 +226,19 @@ def test_a_run_on_another_file_system_gets_a_copy(tmp_path, plan, monkeypatch):
     assert (w.path / "plan.npz").stat().st_ino != store.plans.path(plan.content_sha256).stat().st_ino
     assert store.get(w.run_id).manifest["plan"]["linked"] is False
     assert plan_file.load(w.path / "plan.npz").content_sha256 == plan.content_sha256
+
+
+def test_status_answers_when_the_runs_cannot_be_listed(tmp_path, plan, monkeypatch):
+    """The disk use is measured by listing every run: a listing the disk refuses costs the figure,
+    never ``status`` (health)."""
+    import errno
+
+    store = RunStore(tmp_path / "state")
+    closed_run(store, plan)
+
+    def refuse(path="."):
+        raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(path))
+
+    monkeypatch.setattr(os, "listdir", refuse)
+    health = store.health()
+    assert "Permission denied" in health["disk"]["error"]
