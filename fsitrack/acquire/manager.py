@@ -92,6 +92,9 @@ class RunManager:
         ``full_entry() -> volts | None``: the full-entry signal a ``full`` threshold is a fraction
         of (the stored ``fsitrack level`` record, or the simulated bench's own figure).
 
+    calibration : callable, optional
+        ``calibration() -> dict``: the manifest's ``calibration`` section for a new run.
+
     The rig has one lease (:meth:`rig_lease`): a run holds it from its start to its close, and
     anything else that opens the devices (``level``, the probe) takes it or is refused, so
     nothing ever opens a device a run holds.
@@ -101,11 +104,14 @@ class RunManager:
                  cache_dir=None, broadcast: Callable[[dict], None] | None = None,
                  snapshot_period_s: float = 0.1, config_snapshot: dict | None = None,
                  prepare_timeout_s: float = 120.0,
-                 full_entry: Callable[[], float | None] | None = None) -> None:
+                 full_entry: Callable[[], float | None] | None = None,
+                 calibration: Callable[[], dict] | None = None) -> None:
         self.open_rig = open_rig
         self.full_entry = full_entry or (lambda: None)
         self._lease = threading.Lock()  # the rig's one lease: a run, or a level measurement
         self.lease_holder: str | None = None
+        #: what the manifest records of the calibration a run uses (``calibration`` section)
+        self.calibration = calibration
         self.store = store
         self.geometry = geometry
         self.cache_dir = cache_dir
@@ -378,8 +384,11 @@ class RunManager:
             self.broadcast({"kind": "run_closed", **self.last_result})
 
     def _manifest(self, req: RunRequest) -> dict:
-        return {"request": req.model_dump(mode="json"), "config": self.config_snapshot,
-                "metadata": dict(req.metadata)}
+        doc = {"request": req.model_dump(mode="json"), "config": self.config_snapshot,
+               "metadata": dict(req.metadata)}
+        if self.calibration is not None:
+            doc["calibration"] = self.calibration()
+        return doc
 
     # ------------------------------------------------------------------ snapshots
     def _snapshots(self, stop: threading.Event) -> None:

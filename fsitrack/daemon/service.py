@@ -23,8 +23,9 @@ from fsitrack.acquire.rigs import rig_factory, sim_faults
 from fsitrack.config import ServiceConfig
 from fsitrack.config.request import RunRequest
 from fsitrack.daemon.errors import to_rpc_error
-from fsitrack.daemon.rpc import Encoded
-from fsitrack.errors import FsitrackError, NoRun, RunIdError, RunNotFoundError
+from fsitrack.daemon.rpc import Encoded, resolve_gid
+from fsitrack.errors import FsitrackError, NoRun, RunIdError, RunNotFoundError, StorageError
+from fsitrack.io.atomic import Share
 from fsitrack.io.jsonable import jsonable
 from fsitrack.store.store import RunStore
 
@@ -37,7 +38,8 @@ class Service:
     def __init__(self, cfg: ServiceConfig, *, cache_dir: Path | None = None) -> None:
         self.cfg = cfg
         self.state_dir = Path(cfg.state_dir).expanduser()
-        self.store = RunStore(self.state_dir)
+        self.store = RunStore(self.state_dir, share=_share_of(cfg))
+        self.store.share_dirs()
         self.recovered = self.store.recover_interrupted()
         self._broadcast = lambda event: None
         self._devices: dict[str, Any] = {}
@@ -64,6 +66,7 @@ class Service:
             broadcast=self._run_event,
             config_snapshot=jsonable(cfg.model_dump(mode="json")),
             full_entry=self.full_entry_volts,
+            calibration=self.calibration_record,
         )
         self._factory = factory
         self._probe_lock = threading.Lock()
@@ -72,6 +75,7 @@ class Service:
         self._snap_cache: tuple[Any, dict[tuple[bool, str], Encoded]] = (None, {})
         self._snap_stats = {"snapshots": 0, "encodes": 0, "served": 0}
         self._cal_cache: tuple[tuple[str, int | None], dict] | None = None
+        #: a run and a calibration never hold the rig at once (a real device admits one owner)
 
     # --- daemon hooks ---------------------------------------------------
     def set_broadcast(self, fn) -> None:
@@ -83,7 +87,8 @@ class Service:
         self._broadcast(event)
 
     def extra_methods(self) -> dict:
-        return {"sim.fault": self.sim_fault, "level": self.level}
+        return {"sim.fault": self.sim_fault, "level": self.level,
+                "runs.reconstruct": self.runs_reconstruct, "calibrate": self.calibrate}
 
     def probe(self) -> dict:
         """Open each device once and say what answered (never raises).
@@ -168,6 +173,22 @@ class Service:
         self._cal_cache = (key, out)
         return out
 
+    def calibration_record(self) -> dict:
+        """The manifest's ``calibration`` section: the file, its digest and values
+        (:func:`fsitrack.io.calibration.calibration_record`), and ``truth_mapping``, where a run's
+        stage truth (mm -> FOV px) comes from: the calibration on real optics, the simulated
+        bench's own mapping on simulated optics."""
+        from fsitrack.acquire.rigs import all_simulated
+        from fsitrack.io.calibration import calibration_path, calibration_record
+
+        doc = calibration_record(calibration_path(self.cfg))
+        if self.cfg.devices.dmd.kind == "sim":
+            doc["truth_mapping"] = "simulated bench" + (" (all devices simulated)" if all_simulated(self.cfg)
+                                                        else " (real stage)")
+        else:
+            doc["truth_mapping"] = "calibration" if doc.get("valid") else None
+        return doc
+
     def snapshot_stats(self) -> dict:
         """``computed``: snapshots the run manager computed (one reconstruction each);
         ``snapshots``: distinct snapshots served; ``encodes``: encodings made (at most one per
@@ -251,7 +272,7 @@ class Service:
             raise RpcError(DEVICE_UNAVAILABLE, self._rig_error, {"device": "rig"})
         try:
             req = self.request_from(dict(params or {}))
-            run_id = self.manager.start(req)
+            run_id = self.manager.start(req)  # refused while the rig's lease is held (a calibration)
         except FsitrackError as e:
             raise to_rpc_error(e) from e
         return {"run_id": run_id, "mode": req.mode, "frames": req.frames}
@@ -280,6 +301,87 @@ class Service:
         except (RunNotFoundError, RunIdError) as e:  # a malformed id names no run either
             raise RpcError(NOT_FOUND, str(e), {"run_id": run_id}) from e
         return jsonable(info)
+
+    def calibrate(self, range_mm: list | None = None, positions: int = 8, frames: int = 4,
+                  dark_patterns: int = 2000, min_snr: float = 5.0) -> dict:
+        """``calibrate``: measure stage mm -> FOV px and the dark level on the daemon's own rig
+        (:func:`fsitrack.acquire.calibrate.calibrate`) and store it where the config says
+        (``calibration.path``, else ``<state_dir>/calibration.json``, 0640 in the group); the
+        daemon holds the devices, so ``fsitrack calibrate`` asks it rather than open them a
+        second time.  Refused while a run holds the rig, and a run while it calibrates."""
+        import math
+
+        from fsitrack.acquire.calibrate import calibrate
+        from fsitrack.daemon.rpc import DEVICE_UNAVAILABLE, InvalidParams, RpcError
+        from fsitrack.drivers.errors import DeviceError
+        from fsitrack.errors import MeasurementError, RunInProgress
+        from fsitrack.io.calibration import calibration_path, save_calibration
+
+        if self._factory is None:
+            raise RpcError(DEVICE_UNAVAILABLE, self._rig_error, {"device": "rig"})
+        def number(v) -> bool:
+            return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+        if range_mm is not None and not (isinstance(range_mm, list | tuple) and len(range_mm) == 2
+                                         and all(number(v) for v in range_mm)):
+            raise InvalidParams("calibrate: range_mm must be [a, b] in mm", param="range_mm")
+        for name, v in (("positions", positions), ("frames", frames), ("dark_patterns", dark_patterns)):
+            if not isinstance(v, int) or isinstance(v, bool):
+                raise InvalidParams(f"calibrate: {name} must be a whole number", param=name)
+        if not number(min_snr):
+            raise InvalidParams("calibrate: min_snr must be a number", param="min_snr")
+        try:
+            with self.manager.rig_lease("a calibration"):  # refused while a run (or level) holds the rig
+                log.info("calibrate: started (range %s mm, %d positions)", range_mm, positions)
+                cal = calibrate(self.cfg, range_mm=tuple(range_mm) if range_mm is not None else None,
+                                positions=positions, frames=frames, dark_patterns=dark_patterns,
+                                min_snr=float(min_snr), config_name="daemon", open_rig=self._factory,
+                                progress=lambda what: self._broadcast(
+                                    {"kind": "progress", "what": "calibrate", "step": what}))
+                path = save_calibration(cal, calibration_path(self.cfg), share=self.store.share)
+        except RunInProgress as e:
+            raise to_rpc_error(e) from e
+        except ValueError as e:
+            raise InvalidParams(f"calibrate: {e}") from e
+        except DeviceError as e:
+            raise to_rpc_error(e) from e
+        except MeasurementError as e:  # a calibration that could not be measured: why, and where
+            raise RpcError(DEVICE_UNAVAILABLE, str(e), {"device": e.device or "rig"}) from e
+        except OSError as e:
+            raise to_rpc_error(StorageError.wrap(e, calibration_path(self.cfg), "writing the calibration")) \
+                from e
+        self._cal_cache = None
+        log.info("calibrate: stored in %s (%.5f mm/px)", path, cal.mm_per_px)
+        return jsonable({**cal.to_json(), "path": str(path)})
+
+    def runs_reconstruct(self, run_id: str, correct: bool = True) -> dict:
+        """``runs.reconstruct``: rebuild a stored run's results from its raw data into a new results
+        version inside the run, written by the daemon (the run directory's owner), in the group's
+        modes: what ``fsitrack reconstruct RUN`` asks, since a group member reads runs but may not
+        write into them.  The run in progress is refused (its results are still to come)."""
+        from fsitrack.daemon.rpc import NOT_FOUND, RUN_IN_PROGRESS, InvalidParams, RpcError
+        from fsitrack.io.offline import reconstruct_stored
+
+        if not isinstance(correct, bool):
+            raise InvalidParams("runs.reconstruct: correct must be true or false", param="correct")
+        try:
+            info = self.store.get(run_id)
+        except (RunNotFoundError, RunIdError) as e:
+            raise RpcError(NOT_FOUND, str(e), {"run_id": run_id}) from e
+        if info.run_id == self.manager.run_id and self.manager.state.value != "idle":
+            raise RpcError(RUN_IN_PROGRESS, f"run {run_id} is in progress: reconstruct it once it ends",
+                           {"run_id": run_id})
+        try:
+            outdir, summary = reconstruct_stored(info.path, correct=correct, share=self.store.share)
+        except OSError as e:  # a disk that refuses: the storage error, naming the directory
+            raise to_rpc_error(StorageError.wrap(e, info.path, "writing the results")) from e
+        except FsitrackError as e:
+            err = to_rpc_error(e)
+            if err is None:
+                raise
+            raise err from e
+        log.info("run %s reconstructed into %s", run_id, outdir)
+        return jsonable({"run_id": run_id, "out": str(outdir), **summary})
 
     def snapshot(self, images: bool = False, encoding: str = "json") -> Encoded:
         """The live snapshot (``Snapshot.to_json``), encoded once per snapshot and variant and
@@ -362,6 +464,19 @@ def _snapshot_doc(snap, images: bool, encoding: str) -> dict:
         a = np.ascontiguousarray(getattr(snap, name), dtype="<f4")
         doc[name] = {"dtype": "<f4", "shape": list(a.shape), "b64": base64.b64encode(a.data).decode("ascii")}
     return doc
+
+
+def _share_of(cfg: ServiceConfig) -> Share:
+    """Run files 0640 and run directories 2750 in the socket's group (``[socket] group``; none:
+    the daemon's own group): whoever may command the rig reads its runs."""
+    group = cfg.socket.group
+    if group is None:
+        return Share()
+    try:
+        return Share(gid=resolve_gid(group))
+    except ValueError as e:  # the socket's bind refuses it too, naming the group
+        log.warning("runs keep the daemon's group: %s", e)
+        return Share()
 
 
 def _refuse_rig(reason: str | None):

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from fsitrack.errors import CalibrationFileError
+from fsitrack.io.atomic import Share
 from fsitrack.io.results import write_json
 
 FORMAT = "fsitrack-calibration"
@@ -99,11 +100,11 @@ def calibration_path(cfg) -> Path:
     return Path(cfg.state_dir).expanduser() / "calibration.json"
 
 
-def save_calibration(cal: Calibration, path) -> Path:
-    """Write atomically (a reader never sees half a file)."""
+def save_calibration(cal: Calibration, path, share: Share | None = None) -> Path:
+    """Write atomically (a reader never sees half a file); ``share``: its mode and group."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    return write_json(path, cal.to_json())
+    return write_json(path, cal.to_json(), share)
 
 
 def load_calibration(path) -> Calibration:
@@ -156,3 +157,28 @@ def image_scale(config: dict | None) -> dict:
     if nominal:
         return {"mm_per_px": float(nominal), "source": "nominal (optics.mm_per_px; not calibrated)"}
     return {"mm_per_px": None, "source": "no scale: no calibration and no optics.mm_per_px"}
+
+
+def calibration_record(path) -> dict:
+    """What a run's manifest records of the calibration it ran with (``calibration``): the file,
+    its SHA-256 and the values used (scale, angle, offset, dark level, when it was measured), or
+    ``present`` False and ``why``."""
+    import hashlib
+
+    path = Path(path)
+    doc: dict[str, Any] = {"path": str(path), "present": False}
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        return {**doc, "why": f"no calibration file {path.name} (`fsitrack calibrate` writes it)"}
+    except OSError as e:
+        return {**doc, "why": f"cannot read {path}: {e.strerror or e}"}
+    doc.update(present=True, sha256=hashlib.sha256(data).hexdigest(), bytes=len(data))
+    try:
+        cal = Calibration.from_json(json.loads(data), str(path))
+    except (CalibrationFileError, ValueError, UnicodeDecodeError) as e:
+        return {**doc, "valid": False, "why": str(e)}
+    doc.update(valid=True, time=cal.time, px_per_mm=cal.px_per_mm, mm_per_px=cal.mm_per_px,
+               angle_deg=cal.angle_deg, offset_px=list(cal.offset_px), residual_rms_px=cal.residual_rms_px,
+               dark_v=cal.dark_v, dark_noise_v=cal.dark_noise_v, config=cal.config, rigs=dict(cal.rigs))
+    return doc
