@@ -65,6 +65,23 @@ def as_account(user: tuple[int, int], groups: list[int] | None = None) -> list[s
     return ["setpriv", f"--reuid={user[0]}", f"--regid={user[1]}", grp]
 
 
+def wait_until_answers(socket: str | os.PathLike, proc: subprocess.Popen, wait: float = WAIT) -> None:
+    """Until the daemon at ``socket`` answers ``status``: the socket file exists from ``bind``,
+    before ``listen`` (the daemon sets its mode and group in between), so its existence alone
+    says nothing; raises RuntimeError if ``proc`` exits or ``wait`` s pass."""
+    deadline = time.monotonic() + wait
+    while time.monotonic() < deadline:
+        try:
+            with Client(socket, timeout=5) as c:
+                c.call("status")
+            return
+        except (DaemonNotRunning, OSError):
+            if proc.poll() is not None:
+                raise RuntimeError(f"daemon exited: {proc.returncode}") from None
+            time.sleep(0.05)
+    raise RuntimeError("daemon did not answer")
+
+
 class DaemonProcess:
     """``fsitrack daemon --config cfg`` as a child process; its state is under ``cfg.parent / "state"``.
 
@@ -83,19 +100,13 @@ class DaemonProcess:
         self.proc = subprocess.Popen([*as_user, *FSITRACK, "daemon", "--config", str(cfg)], stdout=self.log,
                                      stderr=subprocess.STDOUT, env={**daemon_env(cfg), **(env or {})})
         self.socket = socket or cfg.parent / "state" / "control.sock"
-        deadline = time.monotonic() + wait
-        while time.monotonic() < deadline:
-            try:
-                with Client(self.socket, timeout=5) as c:
-                    c.call("status")
-                return
-            except (DaemonNotRunning, OSError):
-                if self.proc.poll() is not None:
-                    log = (cfg.parent / "daemon.log").read_text()
-                    raise RuntimeError(f"daemon exited: {log}") from None
-                time.sleep(0.05)
-        self.stop(signal.SIGKILL)
-        raise RuntimeError("daemon did not answer")
+        try:
+            wait_until_answers(self.socket, self.proc, wait)
+        except RuntimeError:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"daemon exited: {(cfg.parent / 'daemon.log').read_text()}") from None
+            self.stop(signal.SIGKILL)
+            raise
 
     def client(self, timeout: float | None = 30.0) -> Client:
         return Client(self.socket, timeout=timeout)

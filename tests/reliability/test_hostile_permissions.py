@@ -20,12 +20,12 @@ import subprocess
 import sys
 import tempfile
 import threading
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
+from harness import wait_until_answers
 
 from fsitrack.daemon import rpc
 from fsitrack.daemon.client import Client
@@ -219,11 +219,7 @@ def test_daemon_process_owns_no_inet_socket(sockdir):
     proc = subprocess.Popen([sys.executable, str(HANDLERS_FILE), "--socket", path],
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + WAIT
-        while not os.path.exists(path):
-            assert proc.poll() is None, f"daemon exited early: {proc.returncode}"
-            assert time.monotonic() < deadline, "no socket from the daemon"
-            time.sleep(0.01)
+        wait_until_answers(path, proc, WAIT)  # the file exists from bind(), before listen()
         with Client(path, timeout=WAIT) as c:   # exercise it: calls, a run, a subscription
             assert c.call("status")["state"] == "idle"
             c.call("devices")
