@@ -112,11 +112,7 @@ def run_demo(a) -> int:
             ms = doc["trigger_latency_s"] * 1e3
             print(f"  trigger latency {ms:.2f} ms (threshold crossing -> first pattern)")
         print(f"  frames: {doc['frames_acquired']} acquired, {doc['frames_reconstructed']} while in view")
-        if doc.get("tracking_rmse_px") is not None:
-            print(f"  tracking RMSE vs the stage's logged truth: {doc['tracking_rmse_px']:.3f} px")
-        if "psnr_db" in doc:
-            print(f"  image vs the scene's truth: PSNR {doc['psnr_db']:.2f} dB, SSIM {doc['ssim']:.3f}")
-        for line in quality_lines(q):
+        for line in quality_lines(q):  # tracking RMSE vs the stage's truth, PSNR/SSIM vs the scene's
             print(f"  {line}")
         for name, p in doc["pictures"].items():
             print(f"  {name}: {p}")
