@@ -81,7 +81,8 @@ def rig_factory(cfg: ServiceConfig, **sim_hooks: Any):
         return sim_rig_factory(
             cfg.to_bench_dict(), rate_hz=cfg.optics.pattern_rate_hz,
             daq_config=cfg.to_daq_config(),
-            stage_config={"max_speed_mm_s": st.max_speed_mm_s, "max_accel_mm_s2": st.max_accel_mm_s2},
+            stage_config={"max_speed_mm_s": st.max_speed_mm_s, "max_accel_mm_s2": st.max_accel_mm_s2,
+                          "expected_device_id": st.expected_device_id},
             emulator_settings=EmulatorSettings(max_speed_limit_mm_s=st.max_speed_mm_s,
                                                accel_mm_s2=st.max_accel_mm_s2),
             timing=cfg.devices.daq.timing.model_dump(),

@@ -63,3 +63,17 @@ def test_a_simulated_daq_with_a_real_dmd_is_refused_with_the_reason(tmp_path):
     cfg = load_config(p)
     with pytest.raises(ValueError, match="both real or both sim"):
         rig_factory(cfg)
+
+
+def test_the_simulated_stage_is_identified_as_a_real_one_is(tmp_path):
+    """sim.toml names the emulator's device.id: the bench's stage goes through the driver's
+    identity check (a simulated run logged "identity not checked" at every connect), and a
+    config naming another stage is refused naming the field."""
+    text = default_config_path().read_text()
+    text = text.replace('state_dir = "~/.local/state/fsitrack"', f'state_dir = "{tmp_path / "state"}"')
+    assert "expected_device_id = 99999" in text
+    p = tmp_path / "other.toml"
+    p.write_text(text.replace("expected_device_id = 99999", "expected_device_id = 50123"))
+    stage = Service(load_config(p)).probe()["stage"]
+    assert not stage["ok"], stage
+    assert "device.id 99999" in stage["error"] and "expects device.id 50123" in stage["error"], stage
