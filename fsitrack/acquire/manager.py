@@ -25,6 +25,7 @@ import structlog
 
 from fsitrack.acquire.run import Run
 from fsitrack.acquire.states import Mode, State, check_transition
+from fsitrack.acquire.trace import MonitorTrace
 from fsitrack.config.request import RunRequest
 from fsitrack.errors import BadInput, RunInProgress, RunRefused, RunRequestError, StorageError
 from fsitrack.io.jsonable import jsonable
@@ -58,6 +59,9 @@ class Snapshot:
     edges: np.ndarray | None = None
     t: float = 0.0
     seq: int = 0  # snapshots the manager has computed since it started (0: none yet)
+    #: a monitor run's armed photodiode stream (:meth:`MonitorTrace.to_json`): live while armed,
+    #: the stream around the crossing once triggered; None before arming and in other modes
+    monitor: dict | None = None
 
     def to_json(self, with_images: bool = False) -> dict:
         d = jsonable({f.name: getattr(self, f.name) for f in dataclass_fields(self)
@@ -115,6 +119,7 @@ class RunManager:
         self._publish_lock = threading.Lock()  # the state and the snapshot that shows it, together
         self._pipe: FramePipeline | None = None
         self._pipe_lock = threading.Lock()  # held only to feed the pipeline or copy it
+        self._trace: MonitorTrace | None = None  # the armed stream's ring (monitor runs)
         self.lock_wait_max_s = 0.0
         self.last_result: dict | None = None
         self.run_id: str | None = None
@@ -240,6 +245,10 @@ class RunManager:
             self._pipe = pipe
             self.lock_wait_max_s = 0.0
 
+    def attach_trace(self, trace: MonitorTrace) -> None:
+        """The armed stream's ring: the snapshots carry it from now on (armed: before any frame)."""
+        self._trace = trace
+
     def feed(self, values: np.ndarray) -> None:
         """Feed the run's pipeline; the longest wait for its lock (a snapshot copying it) is kept
         in :attr:`lock_wait_max_s`."""
@@ -269,6 +278,7 @@ class RunManager:
         self._snapshot = Snapshot(state=self._state.value, mode=req.mode, frames_total=req.frames,
                                   seq=self.snapshots_computed)
         self._pipe = None
+        self._trace = None
         self.to(State.PREPARING)
         try:
             plan, hit = plan_file.load_or_build(params, self.cache_dir)
@@ -336,14 +346,18 @@ class RunManager:
         self._publish_snapshot(last)
 
     def _publish_snapshot(self, last: list) -> None:
-        if self._pipe is None:
+        pipe, trace = self._pipe, self._trace
+        if pipe is None and trace is None:  # preparing: nothing to show yet
             return
-        with self._pipe_lock:  # a copy of the spectrum and the newest position: microseconds
-            view = self._pipe.frozen()
-        n = view.frames_done
-        img = view.image() if n else None  # the FFTs, outside the acquisition's lock
-        edges = view.edges() if n else None
-        pos = (view.x[n - 1], view.y[n - 1], view.dx[n - 1], view.dy[n - 1]) if n else None
+        n, img, edges, pos = 0, None, None, None
+        if pipe is not None:
+            with self._pipe_lock:  # a copy of the spectrum and the newest position: microseconds
+                view = pipe.frozen()
+            n = view.frames_done
+            img = view.image() if n else None  # the FFTs, outside the acquisition's lock
+            edges = view.edges() if n else None
+            pos = (view.x[n - 1], view.y[n - 1], view.dx[n - 1], view.dy[n - 1]) if n else None
+        monitor = trace.to_json() if trace is not None else None  # a copy of the ring, then its envelope
         now = time.monotonic()
         rate = (n - last[0]) / max(now - last[1], 1e-9)
         last[:] = n, now
@@ -351,7 +365,8 @@ class RunManager:
             self.snapshots_computed += 1
             s = Snapshot(state=self._state.value, run_id=self.run_id, mode=self._snapshot.mode,
                          frames_done=n, frames_total=self._snapshot.frames_total, rate_hz=rate,
-                         image=img, edges=edges, t=time.time(), seq=self.snapshots_computed)
+                         image=img, edges=edges, t=time.time(), seq=self.snapshots_computed,
+                         monitor=monitor)
             if pos is not None:
                 s.x_px, s.y_px, s.dx_px, s.dy_px = (float(v) for v in pos)
             self._snapshot = s  # one reference swap: readers never see a half-built snapshot

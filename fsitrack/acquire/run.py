@@ -26,7 +26,6 @@ run (the state, the published snapshot, the last result).  The steps, in order
 
 from __future__ import annotations
 
-import collections
 import threading
 import time
 import traceback
@@ -39,6 +38,7 @@ import structlog
 from fsitrack.acquire.exit_rule import ExitRule
 from fsitrack.acquire.rig import OpenRig, quietly, show_and_read
 from fsitrack.acquire.states import ExitStatus, Mode, State
+from fsitrack.acquire.trace import TRACE_VIEW_S, MonitorTrace
 from fsitrack.acquire.truth import stage_truth
 from fsitrack.config.request import RunRequest, StageProgram
 from fsitrack.drivers.errors import DeviceError, DeviceTimeout
@@ -89,6 +89,9 @@ class Run:
         self.pipe: FramePipeline | None = None
         self.background: np.ndarray | None = None
         self.trigger: dict = {}
+        #: the armed photodiode stream's newest samples (monitor runs, from arming on): the
+        #: live snapshot's trace and the trigger record's ``trace_v``
+        self.monitor_trace: MonitorTrace | None = None
         self.degraded: list[str] = []
         self.delivered = 0  # samples the DAQ handed to this run
         self.stored = 0  # samples handed to storage (and to self.samples)
@@ -333,24 +336,25 @@ class Run:
         level = noise = thr = None
         run = 0
         max_samples = int(req.arm_timeout_s * rate)  # device time, so the fast bench agrees
-        recent: collections.deque[np.ndarray] = collections.deque()  # the trace's samples, block by block
-        held = 0
+        # one ring for the live snapshot (half a second) and the record (TRACE_SAMPLES), allocated
+        # here, written block by block without allocating
+        trace = MonitorTrace(rate, capacity=max(TRACE_SAMPLES, round(TRACE_VIEW_S * rate)))
+        self.monitor_trace = trace
+        self.m.attach_trace(trace)
         try:
             with rig.clock.released():
                 for block in acq.blocks():
                     self.check_cancel()
                     self.check_program()
                     v = block.values
-                    recent.append(v)
-                    held += v.size
-                    while held - recent[0].size >= TRACE_SAMPLES:
-                        held -= recent.popleft().size
                     if level is None:
+                        trace.write(v)
                         cal.append(v)
                         if sum(c.size for c in cal) >= n_cal:
                             allv = np.concatenate(cal)
                             level, noise = float(allv.mean()), float(allv.std())
                             thr = req.threshold.volts(noise)
+                            trace.set_level(level, noise, thr)
                         continue
                     over = np.abs(v - level) > thr
                     # consecutive samples over the threshold, carried across blocks
@@ -362,10 +366,14 @@ class Run:
                             break
                     if idx is not None:
                         t_cross = t0 + (block.first_index + idx + 1) / rate
-                        trace = np.concatenate(recent)[: held - (v.size - idx - 1)][-TRACE_SAMPLES:]
+                        trace.write(v[: idx + 1])
+                        trace.crossed(block.first_index + idx)
+                        upto = trace.recent(TRACE_SAMPLES)  # the record: up to the crossing sample
+                        trace.write(v[idx + 1:])  # the live trace: the rest of the block, after it
                         return {"t_cross": t_cross, "level_v": level, "noise_v": noise,
                                 "threshold_v": thr, "sample_index": int(block.first_index + idx),
-                                "trace_v": np.round(trace, 7).tolist(), "trace_rate_hz": rate}
+                                "trace_v": np.round(upto, 7).tolist(), "trace_rate_hz": rate}
+                    trace.write(v)
                     if block.first_index + v.size > max_samples:
                         raise TimeoutError(f"no object within arm_timeout_s = {req.arm_timeout_s} s")
         finally:

@@ -165,3 +165,34 @@ def test_a_page_of_the_daemons_own_view_reconnects_by_itself_when_the_daemon_res
               "the run after the restart")
     finally:
         d.stop()
+
+
+def test_the_armed_photodiode_stream_shows_live_with_its_level_and_threshold(rig, browser):
+    """A monitor run armed (its threshold out of reach): the photodiode plot follows the daemon's
+    snapshots of the armed stream, with the background level and the threshold lines; aborted."""
+    d, v = rig["daemon"], rig["view"]
+    open_page(browser, v)
+    run_id = d.call("run.start", mode="monitor", frames=200, steps=3, arm_timeout_s=600.0,
+                    threshold={"value": 5.0, "unit": "V", "consecutive": 20},
+                    stage={"kind": "none"})["run_id"]
+    first = until(browser, f"const v = window.fsiview; return v.runId === '{run_id}' && v.pd && v.pd.live "
+                           "&& v.snapshot.state === 'armed' && v.snapshot.monitor.level_v !== null && v.pd",
+                  "the live armed stream")
+    later = until(browser, f"const p = window.fsiview.pd; return p.end > {first['end']} && p.live && p",
+                  "it to move on")
+    got = browser.execute_script(
+        "const v = window.fsiview, c = document.getElementById('pd');"
+        "const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;"
+        "let blue = 0, red = 0;"
+        "for (let i = 0; i < d.length; i += 4) { if (d[i+2] > 150 && d[i] < 80) blue++;"
+        "  if (d[i] > 150 && d[i+1] < 90 && d[i+2] < 90) red++; }"
+        "return {blue, red, mon: v.snapshot.monitor, note: document.getElementById('pd-note').textContent}")
+    d.call("run.abort")
+    until(browser, f"const v = window.fsiview; return v.result && v.result.run_id === '{run_id}'",
+          "the aborted run")
+    mon = got["mon"]
+    assert later["bins"] == len(mon["min_v"]) > 0 and later["cross"] is None
+    assert mon["threshold_v"] == 5.0 and mon["level_v"] is not None
+    assert got["blue"] > 50, got  # the stream's envelope is drawn ...
+    assert got["red"] > 50, got  # ... and the threshold lines
+    assert "armed, waiting for the object" in got["note"], got["note"]

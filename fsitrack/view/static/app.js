@@ -95,6 +95,7 @@ function onSnapshot(s) {
   $("progress").max = s.frames_total || 1; $("progress").value = s.frames_done;
   $("frames").textContent = `${s.frames_done} / ${s.frames_total} frames`;
   $("rate").textContent = `${s.rate_hz.toFixed(0)} frames/s`;
+  if (s.monitor) drawTrigger();
   if (s.dx_px !== null && s.frames_done) {
     const last = view.traj[view.traj.length - 1];
     if (!last || last[0] !== s.frames_done - 1) view.traj.push([s.frames_done - 1, s.x_px, s.y_px, s.dx_px, s.dy_px]);
@@ -159,8 +160,43 @@ function drawTraj() {
   $("traj-note").textContent = note;
 }
 
+// The armed photodiode stream of the daemon's snapshots (a monitor run, from arming on): a
+// min/max envelope of its newest half second, with the background level and the threshold.
+function drawMonitor(mon, closed) {
+  const rate = mon.rate_hz, per = mon.bin_samples, n = mon.min_v.length;
+  const crossed = mon.cross_index !== null && mon.cross_index !== undefined;
+  const ref = crossed ? mon.cross_index : mon.end_index;  // t = 0: the crossing, or the newest sample
+  const x = [], y = [];
+  for (let i = 0; i < n; i++) {  // each bin a vertical stroke from its min to its max
+    const t = ((mon.first_index + (i + 0.5) * per - ref) * 1e3) / rate;
+    x.push(t, t); y.push(mon.min_v[i], mon.max_v[i]);
+  }
+  const marks = [];
+  if (mon.level_v !== null) {
+    marks.push({ y: mon.level_v, colour: "#444", dash: [], label: `background level ${mon.level_v.toFixed(4)} V (noise ${mon.noise_v.toExponential(2)} V)` },
+               { y: mon.level_v + mon.threshold_v, colour: "#c0392b", label: `threshold level +- ${mon.threshold_v.toFixed(4)} V` },
+               { y: mon.level_v - mon.threshold_v, colour: "#c0392b" });
+  }
+  if (crossed) marks.push({ x: 0, colour: "#2a7a3a", dash: [2, 2], label: "threshold crossing" });
+  drawLines($("pd"), [{ x, y, colour: "#1f5fbf", width: 1, label: crossed ? "photodiode (armed stream)" : "photodiode, armed: live" }],
+            { ylabel: "photodiode (V)", marks,
+              xlabel: crossed ? "time from the threshold crossing (ms)" : "time before the newest sample (ms)" });
+  const span = ((n * per) / rate) * 1e3;
+  view.pd = { live: !crossed, bins: n, end: mon.end_index, cross: crossed ? mon.cross_index : null };
+  view.pdDraws = (view.pdDraws || 0) + 1;
+  const lat = view.result?.closed?.trigger_latency_s;
+  $("pd-note").textContent = (crossed
+    ? `the armed stream around the crossing (monitor sample ${mon.cross_index}), ${span.toFixed(0)} ms` +
+      (closed && lat !== undefined && lat !== null ? `; first pattern ${(lat * 1e3).toFixed(2)} ms later` : "")
+    : `armed, waiting for the object: the newest ${span.toFixed(0)} ms of the monitor stream at ${(rate / 1e3).toFixed(0)} kS/s` +
+      (mon.level_v === null ? " (measuring the background level)" : "")) +
+    ` (min/max of every ${per} samples). The run's record keeps the ${closed ? "" : "last "}samples up to the crossing (stop.json trigger.trace_v).`;
+}
+
 function drawTrigger() {
   const trig = view.result?.closed?.trigger, mode = view.run?.info?.manifest?.request?.mode;
+  const mon = view.snapshot?.run_id === view.runId ? view.snapshot?.monitor : null;
+  if (mon && mon.min_v.length) { drawMonitor(mon, !!view.result); return; }
   const missing = "The trace comes with the run's trigger record (the armed samples up to the crossing) " +
     "once the run closes; until then: the trigger's figures only.";
   if (!trig) {
