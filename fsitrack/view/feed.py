@@ -229,7 +229,7 @@ class DaemonFeed:
             path = Path(info.get("path") or "")
             res = path / "results"
             doc["calibration"] = self.calibration
-            doc["summary"] = _read_json(res / "summary.json", doc["missing"])
+            doc["summary"] = read_doc(res / "summary.json", doc["missing"])
             doc["stop"] = _finite(info.get("stop"))
             doc["trajectory"] = _columns(read_trajectory_csv, res / "trajectory.csv", doc["missing"])
             doc["truth"] = _columns(read_truth_file, path / TRUTH, doc["missing"])
@@ -249,14 +249,20 @@ class DaemonFeed:
 
 
 def run_files(info: dict) -> dict:
-    """Which of a run's files exist (names relative to the run directory)."""
+    """Which of a run's files exist (names relative to the run directory), and where its HDF5
+    export is served."""
     path = Path(info.get("path") or "")
     have = [f"results/{n}" for n in RESULT_FILES if (path / "results" / n).is_file()]
     have += [n for n in RUN_FILES if (path / n).is_file()]
-    return {"files": have, "path": str(path)}
+    return {"files": have, "path": str(path), "export": export_url(info.get("run_id"))}
 
 
-def _read_json(p: Path, missing: list | None) -> dict | None:
+def export_url(run_id: str | None) -> str | None:
+    """The view's route to a run's HDF5 export (``fsitrack export RUN``'s file, made on request)."""
+    return f"/runs/{run_id}/export.h5" if run_id else None
+
+
+def read_doc(p: Path, missing: list | None) -> dict | None:
     try:
         return _finite(json.loads(p.read_text()))
     except (OSError, ValueError) as e:

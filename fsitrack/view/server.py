@@ -24,8 +24,11 @@ import hmac
 import ipaddress
 import json
 import logging
+import os
 import secrets
+import shutil
 import sys
+import tempfile
 import time
 from collections import deque
 from importlib import resources
@@ -37,7 +40,7 @@ from aiohttp import WSMsgType, web
 
 from fsitrack.daemon.client import Client, DaemonNotRunning, RpcError
 
-from .feed import REPLAY_ORDER, RESULT_FILES, RUN_FILES, DaemonFeed, Message, run_files
+from .feed import REPLAY_ORDER, RESULT_FILES, RUN_FILES, DaemonFeed, Message, read_doc, run_files
 
 log = logging.getLogger(__name__)
 
@@ -160,6 +163,7 @@ class ViewServer:
         app.router.add_get("/api/runs", self._runs)
         app.router.add_get("/api/runs/{run_id}", self._run)
         app.router.add_get("/runs/{run_id}/files/{name:.+}", self._file)
+        app.router.add_get("/runs/{run_id}/export.h5", self._export)
         app.router.add_post("/api/control/{action}", self._control_call)
         return app
 
@@ -298,8 +302,10 @@ class ViewServer:
 
     async def _run(self, request: web.Request) -> web.Response:
         info = await self._daemon("runs.get", run_id=request.match_info["run_id"])
-        return web.json_response({"info": info, **run_files(info), "calibration": self.feed.calibration},
-                                 dumps=_dumps)
+        missing: list[str] = []
+        summary = read_doc(Path(info.get("path") or "") / "results" / "summary.json", missing)
+        return web.json_response({"info": info, **run_files(info), "summary": summary,
+                                  "missing": missing, "calibration": self.feed.calibration}, dumps=_dumps)
 
     async def _file(self, request: web.Request) -> web.StreamResponse:
         name = request.match_info["name"]
@@ -313,6 +319,41 @@ class ViewServer:
         resp = web.FileResponse(p)
         if p.suffix in (".npy", ".csv", ".jsonl"):
             resp.headers["Content-Disposition"] = f'attachment; filename="{p.name}"'
+        return resp
+
+    async def _export(self, request: web.Request) -> web.StreamResponse:
+        """The run as one HDF5 file, made by :func:`fsitrack.io.export.export_hdf5` (what
+        ``fsitrack export RUN`` writes) into a temporary file, unlinked once open and streamed:
+        nothing is written into the run directory, nothing is left behind."""
+        from fsitrack.errors import CorruptRunError, FsitrackError, NotFound
+        from fsitrack.io.export import export_hdf5
+
+        info = await self._daemon("runs.get", run_id=request.match_info["run_id"])
+        run_id = info["run_id"]
+        tmp = Path(tempfile.mkdtemp(prefix="fsitrack-view-export-"))
+        out = tmp / f"{run_id}.h5"
+        try:
+            try:
+                await asyncio.get_running_loop().run_in_executor(None, export_hdf5, info["path"], out, run_id)
+            except NotFound as e:
+                raise web.HTTPNotFound(text=f"export {run_id}: {e}") from None
+            except CorruptRunError as e:
+                raise web.HTTPConflict(text=f"export {run_id}: {e}") from None
+            except (FsitrackError, OSError) as e:  # the view's temporary directory: full, read-only
+                raise web.HTTPServiceUnavailable(text=f"export {run_id}: {type(e).__name__}: {e}") from None
+            f = open(out, "rb")  # closed below, after streaming
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)  # the open file stays readable until closed
+        with f:
+            size = os.fstat(f.fileno()).st_size
+            resp = web.StreamResponse(headers={
+                "Content-Type": "application/x-hdf5", "Content-Length": str(size),
+                "Content-Disposition": f'attachment; filename="{run_id}.h5"',
+                "X-Content-Type-Options": "nosniff", "Cache-Control": "no-store"})
+            await resp.prepare(request)
+            while chunk := f.read(1 << 20):
+                await resp.write(chunk)
+            await resp.write_eof()
         return resp
 
     async def _control_call(self, request: web.Request) -> web.Response:

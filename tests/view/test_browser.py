@@ -196,3 +196,67 @@ def test_the_armed_photodiode_stream_shows_live_with_its_level_and_threshold(rig
     assert got["blue"] > 50, got  # the stream's envelope is drawn ...
     assert got["red"] > 50, got  # ... and the threshold lines
     assert "armed, waiting for the object" in got["note"], got["note"]
+
+
+def test_the_verdict_its_reasons_and_the_quality_figures_show_with_the_export_link(rig, browser):
+    """A run whose record has ``verdict``, ``verdict_reasons`` and ``quality`` (summary.json):
+    the result card and the past run's panel show them; a record without them shows its status,
+    its ``degraded`` flag and its reason.  The panel links the run's HDF5 export, which downloads."""
+    d = rig["daemon"]
+    run_id = d.call("run.start", mode="track", frames=200)["run_id"]
+    while (d.call("status")["last_result"] or {}).get("run_id") != run_id:
+        time.sleep(0.05)
+    path = d.call("runs.get", run_id=run_id)["path"]
+    summary_path = f"{path}/results/summary.json"
+    summary = json.loads(open(summary_path).read())
+
+    def page():  # a new view server: its feed reads the last run's files again
+        with ViewThread(d.socket) as v:
+            open_page(browser, v)
+            until(browser, f"return window.fsiview.result && window.fsiview.result.run_id === '{run_id}'",
+                  "the last run's result")
+            card = browser.execute_script(
+                "return {verdict: document.getElementById('verdict').textContent,"
+                " cls: document.getElementById('verdict').className,"
+                " reasons: [...document.querySelectorAll('#verdict-reasons li')].map(x => x.textContent),"
+                " figures: [...document.querySelectorAll('#figures tr')].map(tr => [tr.cells[0].textContent,"
+                "   tr.cells[1].textContent]),"
+                " links: [...document.querySelectorAll('#files a')].map(a => a.getAttribute('href'))}")
+            until(browser, f"return document.querySelector('#runs li[data-run-id=\"{run_id}\"]')",
+                  "the runs list")
+            browser.execute_script(f"document.querySelector('#runs li[data-run-id=\"{run_id}\"]').click()")
+            panel = until(browser, f"const p = window.fsiview.panel; return p && p.runId === '{run_id}' && p",
+                          "the run's panel")
+            export = browser.execute_script(
+                "const a = [...document.querySelectorAll('#run-panel a.export')][0];"
+                "return fetch(a.href).then(async r => [r.status, r.headers.get('content-type'),"
+                " new Uint8Array(await r.arrayBuffer()).slice(0, 8).join(',')])")
+        return card, panel, export
+
+    # a record without a verdict: its status, the degraded flag and the reason
+    open(summary_path, "w").write(json.dumps({**summary, "degraded": "stage position log has gaps"}))
+    card, panel, _ = page()
+    assert card["cls"] == "verdict degraded", card
+    assert card["verdict"].startswith(f"{run_id}: degraded (run success)"), card
+    assert card["reasons"] == ["degraded: stage position log has gaps"], card
+
+    quality = {"frames": 200, "tracking_rmse_px": 0.2345, "tracking_snr_db": 31.5, "image_snr_db": 18.25}
+    reasons = ["the tracking SNR is 31.5 dB", "image SNR 18.2 dB is under the 20 dB a success needs"]
+    open(summary_path, "w").write(json.dumps({**summary, "verdict": "degraded", "verdict_reasons": reasons,
+                                              "quality": quality}))
+    try:
+        card, panel, export = page()
+    finally:
+        open(summary_path, "w").write(json.dumps(summary))
+    for shown in (card, panel):
+        assert shown["verdict"].startswith(f"{run_id}: degraded (run success)"), shown
+        assert shown["reasons"] == reasons, shown
+        figs = dict(shown["figures"])
+        assert figs["frames"] == "200" and figs["tracking RMSE"] == "0.2345 px", figs
+        assert figs["tracking SNR"] == "31.50 dB" and figs["image SNR"] == "18.25 dB", figs
+    assert card["cls"] == "verdict degraded"
+    href = f"/runs/{run_id}/export.h5?token="
+    assert any(h.startswith(href) for h in card["links"]), card["links"]
+    assert any(h.startswith(href) for h in panel["links"]), panel["links"]
+    assert export[0] == 200 and export[1] == "application/x-hdf5", export
+    assert export[2] == "137,72,68,70,13,10,26,10", export  # the HDF5 signature

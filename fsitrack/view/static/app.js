@@ -75,6 +75,7 @@ async function setRun(runId) {
   $("runid").textContent = runId;
   $("verdict").textContent = "running"; $("verdict").className = "verdict";
   $("figures").replaceChildren(); $("files").replaceChildren(); $("missing").textContent = "";
+  $("verdict-reasons").replaceChildren(); $("figures-note").textContent = "";
   try {
     const r = await fetch(q(`/api/runs/${encodeURIComponent(runId)}`));
     if (r.ok && view.runId === runId) { view.run = await r.json(); drawTraj(); drawTrigger(); }
@@ -231,6 +232,30 @@ function showVerdict(status, reason, runId) {
   const el = $("verdict");
   el.className = `verdict ${status}`;
   el.textContent = `${runId || ""}: ${status}${reason ? " — " + reason : ""}`;
+  $("verdict-reasons").replaceChildren();
+}
+
+// A run's verdict from its record (stop.json, the run_closed event and summary.json merged):
+// `verdict` ("success" | "degraded" | "failed" | "aborted") with `verdict_reasons` where the
+// record has them; otherwise its status, flagged degraded when the record says so.
+export function verdictOf(rec) {
+  if (rec.verdict) return { verdict: rec.verdict, status: rec.status, reason: rec.reason,
+                            reasons: rec.verdict_reasons || [], fromVerdict: true };
+  const degraded = rec.degraded && rec.status === "success";
+  return { verdict: degraded ? "degraded" : rec.status, status: rec.status, reason: rec.reason,
+           reasons: rec.degraded ? [`degraded: ${rec.degraded}`] : [], fromVerdict: false };
+}
+
+function verdictNodes(runId, rec) {
+  const v = verdictOf(rec);
+  const line = document.createElement("div");
+  line.className = `verdict ${v.verdict}`;
+  line.textContent = `${runId}: ${v.verdict || "open"}` +
+    (v.status && v.status !== v.verdict ? ` (run ${v.status})` : "") + (v.reason ? " — " + v.reason : "");
+  const ul = document.createElement("ul");
+  ul.className = "reasons";
+  ul.replaceChildren(...v.reasons.map((r) => Object.assign(document.createElement("li"), { textContent: r })));
+  return { v, line, ul };
 }
 
 const FIGURES = [
@@ -245,24 +270,69 @@ const FIGURES = [
   ["results_error", "results error", (v) => v],
 ];
 
+// a quality figure's label and value from its name: the unit from the suffix
+const UNITS = { _px: "px", _db: "dB", _ms: "ms", _s: "s", _mm: "mm", _hz: "Hz", _v: "V", _pct: "%" };
+export function qualityRow(key, value) {
+  let label = key, unit = "";
+  for (const [suf, u] of Object.entries(UNITS)) if (key.endsWith(suf)) { label = key.slice(0, -suf.length); unit = u; break; }
+  label = label.replace(/_/g, " ").replace(/\bsnr\b/gi, "SNR").replace(/\brmse\b/gi, "RMSE")
+    .replace(/\bpsnr\b/gi, "PSNR").replace(/\bssim\b/gi, "SSIM");
+  const num = typeof value === "number" ? (Number.isInteger(value) ? String(value) : value.toPrecision(4)) : null;
+  const text = value === null ? "—" : num !== null ? `${num}${unit ? " " + unit : ""}`
+    : typeof value === "object" ? JSON.stringify(value) : String(value);
+  return [label, text];
+}
+
+function tableRows(pairs) {
+  return pairs.map(([label, text]) => {
+    const tr = document.createElement("tr");
+    tr.innerHTML = "<td></td><td></td>"; tr.children[0].textContent = label; tr.children[1].textContent = text;
+    return tr;
+  });
+}
+
+// The figures of a run's record: the quality figures (`quality`) when it has them, then the rest.
+function figureRows(rec) {
+  const q = rec.quality && typeof rec.quality === "object" ? rec.quality : null;
+  const rows = [];
+  if (q) rows.push(...Object.entries(q).map(([k, v]) => qualityRow(k, v)));
+  const shown = new Set(rows.map((r) => r[0]));
+  for (const [k, label, f] of FIGURES) {
+    if (rec[k] === undefined || rec[k] === null || (q && k in q)) continue;
+    if (!shown.has(label)) rows.push([label, String(f(rec[k]))]);
+  }
+  return { rows: tableRows(rows), quality: !!q };
+}
+
+function linkTo(runId, name, text) {
+  const a = document.createElement("a");
+  a.href = q(`/runs/${encodeURIComponent(runId)}/files/${name}`); a.textContent = text || name; a.target = "_blank";
+  return a;
+}
+
+function exportLink(url) {
+  const a = document.createElement("a");
+  a.href = q(url); a.textContent = "export.h5"; a.className = "export";
+  a.title = "the run as one NeXus-style HDF5 file (what `fsitrack export RUN` writes), made on request";
+  return a;
+}
+
 function onResult(m) {
   if (m.run_id !== view.runId) { view.runId = null; setRun(m.run_id); }
   view.result = m;
   if (m.calibration) view.scale = m.calibration;
   const c = m.closed || {};
-  showVerdict(c.status, c.reason, m.run_id);
-  const all = { ...(m.stop || {}), ...c, ...(m.summary || {}) };
-  const rows = FIGURES.filter(([k]) => all[k] !== undefined && all[k] !== null).map(([k, label, f]) => {
-    const tr = document.createElement("tr");
-    tr.innerHTML = "<td></td><td></td>"; tr.children[0].textContent = label; tr.children[1].textContent = f(all[k]);
-    return tr;
-  });
-  $("figures").replaceChildren(...rows);
-  $("files").replaceChildren(...(m.files || []).map((name) => {
-    const a = document.createElement("a");
-    a.href = q(`/runs/${encodeURIComponent(m.run_id)}/files/${name}`); a.textContent = name; a.target = "_blank";
-    const span = document.createElement("span"); span.append(a, " "); return span;
-  }));
+  const rec = { ...(m.stop || {}), ...c, ...(m.summary || {}) };
+  const { v, line, ul } = verdictNodes(m.run_id, rec);
+  view.verdict = v;
+  $("verdict").className = line.className; $("verdict").textContent = line.textContent;
+  $("verdict-reasons").replaceChildren(...ul.children);
+  const figs = figureRows(rec);
+  $("figures").replaceChildren(...figs.rows);
+  $("figures-note").textContent = figs.quality ? "" : "this run's record has no quality figures (`quality`): the run's own counts";
+  const links = (m.files || []).map((name) => { const span = document.createElement("span"); span.append(linkTo(m.run_id, name), " "); return span; });
+  if (m.export) links.push(exportLink(m.export));
+  $("files").replaceChildren(...links);
   $("missing").textContent = (m.missing || []).length ? `not available: ${m.missing.join("; ")}` : "";
   drawTraj(); drawTrigger(); loadRuns();
 }
@@ -275,7 +345,8 @@ async function loadRuns() {
     const runs = (await r.json()).sort((a, b) => (b.run_id > a.run_id ? 1 : -1));
     $("runs").replaceChildren(...runs.map((run) => {
       const li = document.createElement("li");
-      li.textContent = `${run.run_id}  ${run.status || "open"}`;
+      li.textContent = `${run.run_id}  ${run.stop?.verdict || run.status || "open"}`;
+      li.dataset.runId = run.run_id;
       li.onclick = () => showRun(run.run_id, li);
       return li;
     }));
@@ -289,18 +360,21 @@ async function showRun(runId, li) {
   const r = await fetch(q(`/api/runs/${encodeURIComponent(runId)}`));
   if (!r.ok) { panel.textContent = `${runId}: ${await r.text()}`; return; }
   const d = await r.json(), stop = d.info.stop || {};
-  const head = document.createElement("p");
-  head.textContent = `${runId}: ${stop.status || "open"}${stop.reason ? " — " + stop.reason : ""}`;
+  const rec = { status: d.info.status, ...stop, ...(d.summary || {}) };
+  const { line, ul } = verdictNodes(runId, rec);
+  const table = document.createElement("table"); table.className = "figures";
+  table.replaceChildren(...figureRows(rec).rows);
   const links = document.createElement("p");
-  for (const name of d.files) {
-    const a = document.createElement("a"); a.href = q(`/runs/${encodeURIComponent(runId)}/files/${name}`);
-    a.textContent = name; a.target = "_blank"; links.append(a, " ");
-  }
-  const kids = [head, links];
+  for (const name of d.files) links.append(linkTo(runId, name), " ");
+  if (d.export) links.append(exportLink(d.export));
+  const kids = [line, ul, table, links];
   const png = d.files.find((f) => f === "results/panel.png") || d.files.find((f) => f === "results/image.png");
   if (png) { const img = document.createElement("img"); img.src = q(`/runs/${encodeURIComponent(runId)}/files/${png}`); img.alt = png; kids.push(img); }
   else kids.push(Object.assign(document.createElement("p"), { className: "note", textContent: "no panel.png for this run (`fsitrack show RUN` draws it)" }));
   panel.replaceChildren(...kids);
+  view.panel = { runId, verdict: line.textContent, reasons: [...ul.children].map((x) => x.textContent),
+                 figures: [...table.rows].map((tr) => [tr.cells[0].textContent, tr.cells[1].textContent]),
+                 links: [...links.querySelectorAll("a")].map((a) => a.getAttribute("href")) };
 }
 
 // ---------------------------------------------------------------- control (with --control only)
