@@ -6,9 +6,12 @@ A sim daemon child on the realtime clock (128 x 128, 20 kHz) runs ``--runs`` mon
 the demo (the object carried through the FOV, the trigger, the exit rule), the stage at a third of the
 demo's speed, then a track run; the screenshot is taken in the last monitor run, 30 % in.
 
-    python bench/view_page.py [--runs 2] [--screenshot docs/view-live.png]
+    python bench/view_page.py [--runs 2] [--screenshot docs/view-live.png] [--armed-screenshot PNG]
+                              [--final-screenshot PNG]
 
-Last line JSON: ``{"updates", "update_rate_hz", "latency_p50_ms", "latency_p99_ms", ...}``.
+Last line JSON: ``{"updates", "update_rate_hz", "latency_p50_ms", "latency_p99_ms", ...}``, with
+``draw_ms_p50`` (the page's time to draw one image or edges frame: colour map, colourbar, scale
+bar) and ``frames_skipped`` (frames a newer one replaced before it was drawn).
 """
 
 from __future__ import annotations
@@ -35,6 +38,10 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", type=int, default=2)
     ap.add_argument("--screenshot", type=Path, default=None)
+    ap.add_argument("--armed-screenshot", type=Path, default=None,
+                    help="the page while the first monitor run is armed (its photodiode stream live)")
+    ap.add_argument("--final-screenshot", type=Path, default=None,
+                    help="the whole page once the last run's results are on screen, a past run's panel open")
     a = ap.parse_args(argv)
     if CHROMIUM is None or CHROMEDRIVER is None:
         print("needs chromium and chromium-driver (apt-get install -y chromium chromium-driver)",
@@ -67,6 +74,7 @@ def main(argv=None) -> int:
         with ViewThread(d.socket) as v:
             drv.get(v.url)
             rows = []
+            armed_shot = False
             for i in range(a.runs + 1):
                 req = monitor if i < a.runs else track
                 n0 = drv.execute_script("return window.fsiview.latencies.length")
@@ -79,6 +87,12 @@ def main(argv=None) -> int:
                     snap, done = st
                     mid = (snap and snap.get("run_id") == run_id and snap["state"] == "acquiring"
                            and snap["frames_done"] > 0.3 * snap["frames_total"])
+                    armed = (snap and snap.get("run_id") == run_id and snap["state"] == "armed"
+                             and (snap.get("monitor") or {}).get("level_v") is not None)
+                    if a.armed_screenshot and not armed_shot and armed:
+                        time.sleep(0.15)  # a snapshot or two later: the page has drawn it
+                        drv.save_screenshot(str(a.armed_screenshot))
+                        armed_shot = True
                     if a.screenshot and not shot and i == a.runs - 1 and mid:
                         drv.save_screenshot(str(a.screenshot))
                         shot = True
@@ -94,7 +108,15 @@ def main(argv=None) -> int:
                              "latency_ms": lat})
                 print(f"{run_id}: {len(lat)} live updates at {rate:.1f}/s, latency median "
                       f"{np.median(lat):.1f} ms, max {max(lat):.1f} ms", file=sys.stderr)
+            if a.final_screenshot:
+                drv.execute_script("document.querySelector('#runs li').click()")
+                time.sleep(1.0)
+                h = drv.execute_script("return document.documentElement.scrollHeight")
+                drv.set_window_size(1500, h + 40)
+                time.sleep(0.5)
+                drv.save_screenshot(str(a.final_screenshot))
             stats = drv.execute_script("return window.fsiview.errors")
+            draw = drv.execute_script("return [window.fsiview.drawMs, window.fsiview.skipped]")
             drv.quit()
     finally:
         drv.quit()
@@ -104,6 +126,8 @@ def main(argv=None) -> int:
           "update_rate_hz": float(np.median([r["rate_hz"] for r in rows if r["updates"] > 1])),
           "latency_p50_ms": float(np.percentile(lat, 50)), "latency_p99_ms": float(np.percentile(lat, 99)),
           "latency_max_ms": float(lat.max()), "page_errors": len(stats),
+          "draw_ms_p50": float(np.median(draw[0])), "draw_ms_max": float(np.max(draw[0])),
+          "frames_skipped": draw[1],
           "screenshot": str(a.screenshot) if a.screenshot else None})
     return 0
 

@@ -186,12 +186,14 @@ def test_the_armed_photodiode_stream_shows_live_with_its_level_and_threshold(rig
         "let blue = 0, red = 0;"
         "for (let i = 0; i < d.length; i += 4) { if (d[i+2] > 150 && d[i] < 80) blue++;"
         "  if (d[i] > 150 && d[i+1] < 90 && d[i+2] < 90) red++; }"
-        "return {blue, red, mon: v.snapshot.monitor, note: document.getElementById('pd-note').textContent}")
+        "return {blue, red, mon: v.snapshot.monitor, pd: v.pd,"
+        "        note: document.getElementById('pd-note').textContent}")
     d.call("run.abort")
     until(browser, f"const v = window.fsiview; return v.result && v.result.run_id === '{run_id}'",
           "the aborted run")
     mon = got["mon"]
-    assert later["bins"] == len(mon["min_v"]) > 0 and later["cross"] is None
+    assert later["cross"] is None
+    assert got["pd"]["bins"] == len(mon["min_v"]) > 0 and got["pd"]["end"] == mon["end_index"]  # drawn
     assert mon["threshold_v"] == 5.0 and mon["level_v"] is not None
     assert got["blue"] > 50, got  # the stream's envelope is drawn ...
     assert got["red"] > 50, got  # ... and the threshold lines

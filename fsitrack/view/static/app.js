@@ -11,7 +11,7 @@ const q = (path) => `${path}${path.includes("?") ? "&" : "?"}token=${encodeURICo
 const view = window.fsiview = {
   connected: false, daemonUp: null, connects: 0, status: null, snapshot: null, result: null,
   runId: null, run: null, scale: null, traj: [], updates: 0, drawn: [], latencies: [],
-  images: {}, frameTimes: [], errors: [],
+  images: {}, frameTimes: [], errors: [], drawMs: [], skipped: 0,
 };
 
 const MAPS = { image: "gray", edges: "magma" };
@@ -104,9 +104,31 @@ function onSnapshot(s) {
   }
 }
 
+// Frames are drawn at the browser's next animation frame, the newest of each kind only: a page
+// that falls behind (a busy machine, a hidden tab) skips stale frames instead of queueing them.
+const pending = {};
+let drawScheduled = false;
+
 function onFrame(f) {
   const final = f.kind.startsWith("final_"), which = final ? f.kind.slice(6) : f.kind;
   if (!final && view.result && view.result.run_id === view.runId) return;  // results stay on screen
+  if (pending[which]) view.skipped++;
+  pending[which] = f;
+  if (!drawScheduled) { drawScheduled = true; requestAnimationFrame(drawPending); }
+}
+
+function drawPending() {
+  drawScheduled = false;
+  for (const which of ["image", "edges"]) {
+    const f = pending[which];
+    if (f) { delete pending[which]; drawFrame(which, f); }
+  }
+}
+
+function drawFrame(which, f) {
+  const final = f.kind.startsWith("final_");
+  if (!final && view.result && view.result.run_id === view.runId) return;
+  const t0 = performance.now();
   view.images[which] = f;
   drawImage($(which), f, MAPS[which]);
   drawColourbar($(`${which}-bar`), f.vmin, f.vmax, MAPS[which], "a.u.");
@@ -114,16 +136,15 @@ function onFrame(f) {
   drawScaleBar($(`${which}-scale`), f.cols, cal, cal ? "" : `px: ${view.scale?.why || "no calibration"}`);
   $(`${which}-title`).textContent = `${which === "image" ? "Image" : "Edges"}: ` +
     (final ? `final, results/${which}.npy (${f.framesDone} frames)` : `live, ${f.framesDone} frames`);
+  view.drawMs.push(performance.now() - t0);
   if (which === "image") {
     const now = performance.timeOrigin + performance.now();
     view.updates++;
     view.drawn.push({ seq: f.seq, final, sum: checksum(f.pixels) });
     view.frameTimes.push(now);
-    // snapshot-to-pixel: from the daemon publishing the snapshot to the frame painted on screen
-    if (!final) requestAnimationFrame(() => {
-      view.latencies.push(performance.timeOrigin + performance.now() - f.t * 1000);
-      showViewRate();
-    });
+    // snapshot-to-pixel: from the daemon publishing the snapshot to its frame drawn, in the
+    // animation frame whose paint shows it
+    if (!final) { view.latencies.push(now - f.t * 1000); showViewRate(); }
   }
 }
 
@@ -179,7 +200,7 @@ function drawMonitor(mon, closed) {
                { y: mon.level_v - mon.threshold_v, colour: "#c0392b" });
   }
   if (crossed) marks.push({ x: 0, colour: "#2a7a3a", dash: [2, 2], label: "threshold crossing" });
-  drawLines($("pd"), [{ x, y, colour: "#1f5fbf", width: 1, label: crossed ? "photodiode (armed stream)" : "photodiode, armed: live" }],
+  drawLines($("pd"), [{ x, y, colour: "#1f5fbf", width: 1, label: crossed ? "photodiode" : "photodiode (live)" }],
             { ylabel: "photodiode (V)", marks,
               xlabel: crossed ? "time from the threshold crossing (ms)" : "time before the newest sample (ms)" });
   const span = ((n * per) / rate) * 1e3;

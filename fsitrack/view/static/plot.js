@@ -115,6 +115,9 @@ export function drawLines(canvas, series, { xlabel = "", ylabel = "", xlim = nul
     ctx.stroke(); ctx.setLineDash([]);
   }
   let ly = m.t + 14;
+  // the legend at the top right, as wide as its longest label
+  const lw = Math.max(0, ...series.filter((s) => s.label).map((s) => ctx.measureText(s.label).width));
+  const lx = W - m.r - lw - 24;
   for (const s of series) {
     ctx.strokeStyle = s.colour; ctx.fillStyle = s.colour; ctx.lineWidth = s.width || 1.5;
     ctx.setLineDash(s.dash || []);
@@ -126,7 +129,7 @@ export function drawLines(canvas, series, { xlabel = "", ylabel = "", xlim = nul
     }
     ctx.stroke(); ctx.setLineDash([]);
     if (s.dots) for (let i = 0; i < s.x.length; i++) ctx.fillRect(X(s.x[i]) - 1.5, Y(s.y[i]) - 1.5, 3, 3);
-    if (s.label) { ctx.fillRect(W - m.r - 150, ly - 4, 14, 2); ctx.fillText(s.label, W - m.r - 132, ly); ly += 14; }
+    if (s.label) { ctx.fillRect(lx, ly - 4, 14, 2); ctx.fillText(s.label, lx + 18, ly); ly += 14; }
   }
   for (const mk of marks) if (mk.label) { ctx.fillStyle = mk.colour; ctx.fillText(mk.label, m.l + 6, ly); ly += 14; }
   return { X, Y };
