@@ -326,7 +326,9 @@ async def _ws_client(url: str, stop: asyncio.Event, ready, out: dict) -> None:
 
 def view_load(tmp: Path, clients: int = 20, runs: int = 3, small: bool = False, progress=None) -> dict:
     """``clients`` WebSocket clients of one ``fsitrack view`` server (on a thread of this process,
-    as a browser's server would be) following the daemon child while ``runs`` runs acquire."""
+    as a browser's server would be) following the daemon child while ``runs`` runs acquire,
+    after ``runs`` baseline runs with no view and no client (the acquisition loop's stall
+    without them)."""
     from fsitrack.config import load_config as read_config
     from fsitrack.view.serve import ViewThread
 
@@ -339,6 +341,9 @@ def view_load(tmp: Path, clients: int = 20, runs: int = 3, small: bool = False, 
     out: dict = {}
     view = ViewThread(str(d.socket), port=0)
     try:
+        # the baseline: the same runs with no view and no client, for the acquisition loop's stall
+        with d.client(timeout=WAIT) as c:
+            base_rows = run_and_check(c, req, tap, store, runs, lambda s: say("baseline, no client: " + s))
         url = view.start().replace("http://", "ws://").replace("/?", "/ws?")
         loop = asyncio.new_event_loop()
         stop = asyncio.Event()
@@ -380,7 +385,19 @@ def view_load(tmp: Path, clients: int = 20, runs: int = 3, small: bool = False, 
             "samples_stored": sum(r["stored"] for r in run_rows),
             "samples_delivered": sum(r["delivered"] for r in run_rows),
             "samples_lost": sum(r["lost"] for r in run_rows),
-            "runs_mismatched": sum(not r["match"] for r in run_rows), "daemon_exit_code": rc}
+            "runs_mismatched": sum(not r["match"] for r in run_rows), "daemon_exit_code": rc,
+            # the acquisition loop's longest block (storage + pipeline) and longest wait for the
+            # pipeline's lock, from the runs' stop records: with the clients, and the baseline
+            "loop_max_ms": _max(run_rows, "loop_max_ms"),
+            "lock_wait_max_ms": _max(run_rows, "lock_wait_max_ms"),
+            "baseline_runs": len(base_rows), "baseline_loop_max_ms": _max(base_rows, "loop_max_ms"),
+            "baseline_lock_wait_max_ms": _max(base_rows, "lock_wait_max_ms"),
+            "baseline_samples_lost": sum(r["lost"] for r in base_rows),
+            "baseline_runs_mismatched": sum(not r["match"] for r in base_rows)}
+
+
+def _max(rows: list[dict], key: str) -> float | None:
+    return max((r[key] for r in rows if r.get(key) is not None), default=None)
 
 
 def cpu_seconds(pid: int) -> float:
@@ -430,10 +447,8 @@ def figures(results: dict, run_rows: list[dict], before: dict, after: dict, wall
         "encodes_per_snapshot": delta["encodes"] / delta["snapshots"] if delta["snapshots"] else 0.0,
         "answers_per_encode": delta["served"] / delta["encodes"] if delta["encodes"] else 0.0,
         "daemon_exit_code": rc,
-        "acquisition_loop_max_ms": max((r["loop_max_ms"] for r in run_rows if r["loop_max_ms"] is not None),
-                                       default=None),
-        "pipeline_lock_wait_max_ms": max((r["lock_wait_max_ms"] for r in run_rows
-                                          if r["lock_wait_max_ms"] is not None), default=None),
+        "acquisition_loop_max_ms": _max(run_rows, "loop_max_ms"),
+        "pipeline_lock_wait_max_ms": _max(run_rows, "lock_wait_max_ms"),
     }
 
 
@@ -474,8 +489,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"samples: {f['samples_expected']} expected, {f['samples_stored']} stored, "
               f"{f['samples_delivered']} delivered by the DAQ, {f['samples_lost']} lost, "
               f"{f['runs_mismatched']} runs not identical; daemon exit code {f['daemon_exit_code']}")
+        print(f"acquisition loop, longest block: {f['loop_max_ms']} ms with the clients, "
+              f"{f['baseline_loop_max_ms']} ms in {f['baseline_runs']} runs before, without a client "
+              f"(longest wait for the pipeline's lock {f['lock_wait_max_ms']} ms, baseline "
+              f"{f['baseline_lock_wait_max_ms']} ms; baseline samples lost {f['baseline_samples_lost']})")
         emit(f)
-        ok = f["samples_lost"] == 0 and f["runs_mismatched"] == 0 and f["runs_success"] == f["runs"]
+        ok = (f["samples_lost"] == 0 and f["runs_mismatched"] == 0 and f["runs_success"] == f["runs"]
+              and f["baseline_samples_lost"] == 0)
         return 0 if ok else 1
     try:
         out = load(tmp, a.clients, a.runs, a.procs, a.period, a.small,
