@@ -12,6 +12,12 @@ Security (docs in README "Live view"):
   page's CSRF token in the ``X-CSRF-Token`` header (a second random value, only in the page
   served with the right token), a JSON content type and an allowed ``Origin``.
 
+Routes: ``/`` the page, ``/static/NAME`` its code, ``/ws`` the WebSocket, ``/api/stats``,
+``/api/runs`` (the daemon's ``runs.list``), ``/api/runs/RUN`` (``runs.get``, the files present,
+results/summary.json), ``/runs/RUN/files/NAME`` (the run files of :data:`RESULT_FILES` and
+:data:`RUN_FILES`), ``/runs/RUN/export.h5`` (the run as ``fsitrack export RUN`` writes it, made
+on request), ``POST /api/control/{start,stop,abort}`` (``--control`` only).
+
 Fan-out: :class:`Hub` holds one bounded queue per browser (``deque(maxlen=queue_len)``): a
 browser that cannot keep up loses its oldest messages (counted in ``/api/stats``), never
 slows the feed or the daemon.
