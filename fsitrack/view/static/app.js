@@ -287,7 +287,6 @@ const FIGURES = [
   ["samples_written", "samples written", (v) => v],
   ["samples_delivered", "samples delivered by the DAQ", (v) => v],
   ["samples_lost", "samples lost", (v) => v],
-  ["degraded", "degraded", (v) => v],
   ["results_error", "results error", (v) => v],
 ];
 
