@@ -17,6 +17,7 @@ bar) and ``frames_skipped`` (frames a newer one replaced before it was drawn).
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
 import tempfile
 import time
@@ -121,6 +122,7 @@ def main(argv=None) -> int:
     finally:
         drv.quit()
         d.stop()
+        shutil.rmtree(tmp, ignore_errors=True)
     lat = np.concatenate([r["latency_ms"] for r in rows])
     emit({"runs": len(rows), "updates": int(lat.size),
           "update_rate_hz": float(np.median([r["rate_hz"] for r in rows if r["updates"] > 1])),
