@@ -150,7 +150,7 @@ class Service:
         or ``mm_per_px`` None and ``why`` (no file, a damaged one); read again only when the
         file changes, so a polled ``status`` stays cheap.  ``nominal_mm_per_px`` is the config's
         ``optics.mm_per_px`` (what the optics were designed for, not measured)."""
-        from fsitrack.io.calibration import calibration_path, load_calibration
+        from fsitrack.io.calibration import calibration_path, image_scale, load_calibration
 
         path = Path(calibration_path(self.cfg))
         try:
@@ -170,6 +170,10 @@ class Service:
                 out.update(mm_per_px=float(cal.mm_per_px), time=cal.time)
             except Exception as e:  # a damaged file: pixels, and why
                 out["why"] = f"calibration {path.name}: {type(e).__name__}: {e}"
+        # the scale the pictures use (:func:`~fsitrack.io.calibration.image_scale`: the calibration,
+        # else the simulated bench's optics, else nominal, its source said), for the live view
+        out["image_scale"] = ({"mm_per_px": out["mm_per_px"], "source": f"calibration {path}"}
+                              if out["mm_per_px"] is not None else image_scale(self.manager.config_snapshot))
         self._cal_cache = (key, out)
         return out
 

@@ -132,8 +132,10 @@ function drawFrame(which, f) {
   view.images[which] = f;
   drawImage($(which), f, MAPS[which]);
   drawColourbar($(`${which}-bar`), f.vmin, f.vmax, MAPS[which], "a.u.");
-  const cal = view.scale?.mm_per_px;
-  drawScaleBar($(`${which}-scale`), f.cols, cal, cal ? "" : `px: ${view.scale?.why || "no calibration"}`);
+  // the pictures' scale: the calibration, else the bench's optics or the nominal one (said so)
+  const sc = view.scale?.image_scale, mm = sc?.mm_per_px ?? view.scale?.mm_per_px;
+  drawScaleBar($(`${which}-scale`), f.cols, mm,
+               !mm ? `px: ${view.scale?.why || "no calibration"}` : sc && !sc.source.startsWith("calibration") ? sc.source : "");
   $(`${which}-title`).textContent = `${which === "image" ? "Image" : "Edges"}: ` +
     (final ? `final, results/${which}.npy (${f.framesDone} frames)` : `live, ${f.framesDone} frames`);
   view.drawMs.push(performance.now() - t0);
