@@ -72,13 +72,15 @@ def test_status_gives_the_calibrations_scale_or_why_there_is_none(svc):
     # the live view's scale bar is the pictures' (io.calibration.image_scale): on the simulated
     # bench its optics, said so, not pixels (the page showed "10 px, uncalibrated")
     bench_mm = svc.cfg.bench.stage_mapping.mm_per_px
-    assert cal["image_scale"] == {"mm_per_px": pytest.approx(bench_mm), "source": "the simulated bench's optics"}
+    assert cal["image_scale"] == {"mm_per_px": pytest.approx(bench_mm),
+                                  "source": "the simulated bench's optics"}
     path = svc.state_dir / "calibration.json"
     save_calibration(Calibration(px_per_mm=2.5, angle_deg=0.0, offset_px=(0.0, 0.0), residual_rms_px=0.1,
                                  dark_v=0.01, dark_noise_v=1e-4, time="2026-12-18T00:00:00Z"), path)
     cal = svc.status()["calibration"]
     assert cal["mm_per_px"] == pytest.approx(0.4) and cal["why"] is None and cal["path"] == str(path)
-    assert cal["image_scale"]["mm_per_px"] == pytest.approx(0.4) and "calibration" in cal["image_scale"]["source"]
+    scale = cal["image_scale"]
+    assert scale["mm_per_px"] == pytest.approx(0.4) and "calibration" in scale["source"]
     path.write_text("{not json")
     cal = svc.status()["calibration"]
     assert cal["mm_per_px"] is None and "calibration.json" in cal["why"]
