@@ -768,8 +768,8 @@ class RunWriter:
             self._lock_fd = fd
         if not (self.path / MANIFEST).exists():
             write_json(self.path / MANIFEST, self.manifest, share)
-        if self._plan_fd is not None and os.fstat(self._plan_fd).st_nlink == 0:
-            self._plan_fd = _copy_back(self._plan_fd, self.path / PLAN, os.O_RDONLY, share, 0o440)
+        if self._plan_fd is not None and not (self.path / PLAN).exists():
+            self._plan_fd = self._restore_plan(share)
         lost = [RESULTS + "/"] if self._results_written and not (self.path / RESULTS).exists() else []
         p = self.path
         while p != self.store.state_dir.parent and p != p.parent:  # the new entries, up to the state dir
@@ -783,6 +783,24 @@ class RunWriter:
                    "re-created from the writer's open files, no sample lost"
                    + (f" ({', '.join(lost)} could not be restored)" if lost else ""), rebuilt=what)
         return True
+
+    def _restore_plan(self, share: Share) -> int:
+        """``plan.npz`` after the run directory was deleted: the plan's stored copy
+        (``state/plans/``) still holds the run's plan under other links, so the run links it again
+        (the deleted name was only one link); a copy of what the run holds open when the stored copy
+        is gone or is another file.  Returns the plan's fd."""
+        stored = (self.manifest.get("plan") or {}).get("stored")
+        held = os.fstat(self._plan_fd)
+        if stored and held.st_nlink > 0:
+            src = self.store.state_dir / stored
+            try:
+                st = os.stat(src)
+                if (st.st_dev, st.st_ino) == (held.st_dev, held.st_ino):
+                    os.link(src, self.path / PLAN)
+                    return self._plan_fd
+            except OSError:
+                pass  # a copy instead
+        return _copy_back(self._plan_fd, self.path / PLAN, os.O_RDONLY, share, 0o440)
 
     def _stop_document(self) -> dict:
         """``stop.json`` as it stands now (the document :meth:`close` returns while it is pending)."""

@@ -242,3 +242,21 @@ def test_status_answers_when_the_runs_cannot_be_listed(tmp_path, plan, monkeypat
     monkeypatch.setattr(os, "listdir", refuse)
     health = store.health()
     assert "Permission denied" in health["disk"]["error"]
+
+
+def test_a_run_directory_deleted_while_open_gets_its_plan_linked_back(tmp_path, plan):
+    """The run's plan.npz is one link of the stored plan: deleting the run directory leaves the
+    inode linked (state/plans/), so "re-create what st_nlink == 0 says is gone" left the rebuilt
+    run without its plan (the storage matrix's run_dir_deleted rows: plan_restored)."""
+    store = RunStore(tmp_path / "state")
+    w = store.create_run("track", {}, plan)
+    w.append_samples(0, np.arange(10.0))
+    w.flush()
+    shutil.rmtree(w.path)
+    w.append_samples(10, np.arange(10.0, 20.0))
+    w.flush()
+    w.close("success")
+    stored = store.plans.path(plan.content_sha256)
+    assert (w.path / "plan.npz").stat().st_ino == stored.stat().st_ino  # linked again, not copied
+    assert plan_file.load(w.path / "plan.npz").content_sha256 == plan.content_sha256
+    np.testing.assert_array_equal(store.read_samples(w.run_id), np.arange(20.0))
