@@ -120,6 +120,8 @@ def reconstruct_run(a) -> int:
                 doc = c.call("runs.reconstruct", run_id=a.run, correct=not a.no_correction)
         except DaemonNotRunning:
             pass
+        except ConnectionError as e:  # the daemon went away mid-call (a restart): the raw data is here
+            say(f"fsitrack reconstruct: {e} before it answered; reconstructing here")
     if doc is None:
         info = store(a).get(a.run)
         try:
