@@ -79,12 +79,30 @@ def _unsilence_pyusb() -> None:
         usb_log.setLevel(logging.WARNING)
 
 
+class _CurrentStderr(logging.StreamHandler):
+    """A stream handler on whatever ``sys.stderr`` is when a record is written (the default
+    stream): one configured while stderr was redirected (the demo run inside a caller that
+    captures its output) never writes into that stream once it is closed."""
+
+    def __init__(self) -> None:
+        super().__init__(sys.stderr)
+
+    @property
+    def stream(self):  # type: ignore[override]
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value) -> None:  # StreamHandler's own assignment: stderr is looked up instead
+        pass
+
+
 def configure_logging(level: str | int = "info", stream: IO[str] | None = None, *,
                       json: bool | None = None, journald_prefix: bool | None = None) -> logging.Handler:
     """Route structlog and stdlib logging to ``stream`` (default stderr); returns the handler.
 
     ``json`` and ``journald_prefix`` default to ``not stream.isatty()``.
     """
+    handler: logging.StreamHandler = _CurrentStderr() if stream is None else logging.StreamHandler(stream)
     stream = sys.stderr if stream is None else stream
     try:
         tty = stream.isatty()
@@ -105,7 +123,6 @@ def configure_logging(level: str | int = "info", stream: IO[str] | None = None, 
         processors=[structlog.stdlib.ProcessorFormatter.remove_processors_meta, *final],
         prefix=journald_prefix,
     )
-    handler = logging.StreamHandler(stream)
     handler.setFormatter(formatter)
     setattr(handler, _HANDLER_FLAG, True)
 

@@ -110,3 +110,27 @@ def test_reconfigure_replaces_its_handler(restore_logging):
                                          (logging.ERROR, 3), (logging.CRITICAL, 2), (5, 7)])
 def test_syslog_priority(level, prio):
     assert syslog_priority(level) == prio
+
+
+def test_the_default_stream_is_stderr_as_it_is_when_a_record_is_written(restore_logging, capsys):
+    """configure_logging() while stderr was redirected (the demo in-process under a caller that
+    captures it) bound the handler to that stream: once closed, every later record (a daemon
+    thread's connection_lost) printed "--- Logging error --- I/O operation on closed file"."""
+    import contextlib
+    import sys
+
+    captured = io.StringIO()
+    with contextlib.redirect_stderr(captured):
+        configure_logging("info", json=True, journald_prefix=False)
+        structlog.get_logger("t").info("during")
+    captured.close()
+    seen = []
+    real = logging.Handler.handleError
+    logging.Handler.handleError = lambda self, record: seen.append(record)  # what would print the error
+    try:
+        structlog.get_logger("t").warning("after")
+    finally:
+        logging.Handler.handleError = real
+    assert seen == []
+    assert json.loads(capsys.readouterr().err.strip().splitlines()[-1])["event"] == "after"
+    assert sys.stderr is not captured
