@@ -52,8 +52,22 @@ def until(drv, js: str, what: str, timeout: float = WAIT):
                          f"{drv.execute_script('return window.fsiview && window.fsiview.errors')}")
 
 
+def load(drv, url: str, timeout: float = WAIT) -> None:
+    """``url`` loaded with the page's script running (``window.fsiview``): a server that came up a
+    moment late gives Chromium's error page, which never runs it, so that is loaded again."""
+    deadline = time.monotonic() + timeout
+    while True:
+        drv.get(url)
+        if drv.execute_script("return !!window.fsiview"):
+            return
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{url} never ran the page's script: "
+                                 f"{drv.execute_script('return document.body && document.body.innerText')!r}")
+        time.sleep(0.2)
+
+
 def open_page(drv, v):
-    drv.get(v.url)
+    load(drv, v.url)
     until(drv, "return window.fsiview && window.fsiview.connected && window.fsiview.daemonUp", "the page")
 
 
@@ -151,7 +165,7 @@ def test_a_page_of_the_daemons_own_view_reconnects_by_itself_when_the_daemon_res
     d = DaemonProcess(cfg)
     try:
         token = (tmp_path / "state" / "view.token").read_text().strip()
-        browser.get(f"http://127.0.0.1:{port}/?token={token}")
+        load(browser, f"http://127.0.0.1:{port}/?token={token}")
         until(browser, "return window.fsiview.connected && window.fsiview.daemonUp", "the page")
         browser.execute_script("window.fsiview.marker = 'same page'")
         assert d.stop(signal.SIGTERM) == 0
@@ -235,12 +249,22 @@ def test_the_verdict_its_reasons_and_the_quality_figures_show_with_the_export_li
                 " new Uint8Array(await r.arrayBuffer()).slice(0, 8).join(',')])")
         return card, panel, export
 
-    # a record without a verdict: its status, the degraded flag and the reason
-    open(summary_path, "w").write(json.dumps({**summary, "degraded": "stage position log has gaps"}))
-    card, panel, _ = page()
-    assert card["cls"] == "verdict degraded", card
-    assert card["verdict"].startswith(f"{run_id}: degraded (run success)"), card
-    assert card["reasons"] == ["degraded: stage position log has gaps"], card
+    # a record without a verdict (a run stored before verdicts): its status, the degraded flag and
+    # the reason; the past run's panel reads the files (the card has the daemon's verdict in memory)
+    stop_path = f"{path}/stop.json"
+    stop = json.loads(open(stop_path).read())
+
+    def bare(doc: dict) -> dict:
+        return {k: v for k, v in doc.items() if k not in ("verdict", "verdict_reasons", "quality")}
+
+    open(summary_path, "w").write(json.dumps({**bare(summary), "degraded": "stage position log has gaps"}))
+    open(stop_path, "w").write(json.dumps(bare(stop)))
+    try:
+        _, panel, _ = page()
+    finally:
+        open(stop_path, "w").write(json.dumps(stop))
+    assert panel["verdict"].startswith(f"{run_id}: degraded (run success)"), panel
+    assert panel["reasons"] == ["degraded: stage position log has gaps"], panel
 
     quality = {"frames": 200, "tracking_rmse_px": 0.2345, "tracking_snr_db": 31.5, "image_snr_db": 18.25}
     reasons = ["the tracking SNR is 31.5 dB", "image SNR 18.2 dB is under the 20 dB a success needs"]
